@@ -1,0 +1,526 @@
+//! The model specification and the bundle manifest: the contract between the trainer (which
+//! writes the spec and the weights), the exporter (which writes the bundle) and the runtime (which
+//! reads it).
+//!
+//! # Inference semantics (the trainer's `eval` and the runtime's `Engine::step` both do exactly this)
+//!
+//! Per control tick `t = 0, 1, 2, …` with camera image `o_t` (u8 RGB `[3, H, W]`):
+//!
+//! 1. **frame**: `(e_t, w_t) = frame(o_t)`, `e_t ∈ R^D`, `w_t ∈ [0, 1]` (the FrameScorer; the
+//!    graph normalises pixels itself). Push `e_t` into the frame ring (capacity `L`).
+//! 2. **fusion** (eq. 2): `S_e += w_t·e_t`, `S_w += w_t`, `n += 1`. When `n == C` the window closes:
+//!    `h = S_e / max(S_w, FUSION_EPS)` is pushed into the dynamics ring (capacity `K`, oldest
+//!    dropped when full), and `S_e, S_w, n` reset to zero.
+//! 3. **reason** runs at `t = 0` and whenever a window closed at this tick: inputs
+//!    `instruction = q` (see [`crate::instruction`]), `dynamics [1, K, D]` left-aligned (oldest
+//!    first, the `n_h` valid windows in slots `0..n_h`, zeros after), `dynamics_mask [1, K]`
+//!    (1.0 for valid slots). The transformer runs causally over `[q, slot_0, …, slot_{K-1}]` and
+//!    `next_dynamics` is its output at the last valid token (token `n_h`; token 0 = `q` when no
+//!    window has closed yet). That output is the goal `g` until the next window closes.
+//!    For [`Variant::Bc`] there is no reason graph and the goal is all zeros; for
+//!    [`Variant::LanguageGoal`] the goal is `q` itself.
+//! 4. **act**: inputs `goal [1, D]`, `frames [1, L, D]` (the last `min(t+1, L)` embeddings,
+//!    left-aligned, oldest first, so the newest `e_t` is in slot `n_f - 1`), `actions [1, L, A]`
+//!    (slot `i` holds the action taken after the frame in slot `i`; the newest frame's slot holds
+//!    zeros), `mask [1, L]` (1.0 for valid slots). Tokens are `[g, e_0, a_0, e_1, a_1, …]` with a
+//!    learned timestep embedding per slot, LayerNorm and a causal mask; `action [1, A]` is the
+//!    head's output at the newest frame token.
+//! 5. The action is `A = joints + 1` values: joint position targets in radians (absolute), then the
+//!    gripper logit (`> 0` = close). The action fed back into the ring has the gripper as 1.0
+//!    (closed) or 0.0 (open) — the decision, not the logit.
+//!
+//! Episode start resets the rings and sums. Every graph has fixed shapes (`[1, …]`).
+
+use serde::{Deserialize, Serialize};
+
+/// Smallest score sum the fusion divides by.
+pub const FUSION_EPS: f32 = 1e-6;
+
+/// Graph input/output names, fixed for every bundle.
+pub mod io {
+    /// frame graph input: u8 `[1, 3, H, W]`.
+    pub const IMAGE: &str = "image";
+    /// frame graph output: f32 `[1, D]`.
+    pub const EMBEDDING: &str = "embedding";
+    /// frame graph output: f32 `[1, 1]` in `[0, 1]`.
+    pub const SCORE: &str = "score";
+    /// reason graph input: f32 `[1, D]`.
+    pub const INSTRUCTION: &str = "instruction";
+    /// reason graph input: f32 `[1, K, D]`.
+    pub const DYNAMICS: &str = "dynamics";
+    /// reason graph input: f32 `[1, K]`.
+    pub const DYNAMICS_MASK: &str = "dynamics_mask";
+    /// reason graph output: f32 `[1, D]`.
+    pub const NEXT_DYNAMICS: &str = "next_dynamics";
+    /// act graph input: f32 `[1, D]`.
+    pub const GOAL: &str = "goal";
+    /// act graph input: f32 `[1, L, D]`.
+    pub const FRAMES: &str = "frames";
+    /// act graph input: f32 `[1, L, A]`.
+    pub const ACTIONS: &str = "actions";
+    /// act graph input: f32 `[1, L]`.
+    pub const MASK: &str = "mask";
+    /// act graph output: f32 `[1, A]`.
+    pub const ACTION: &str = "action";
+}
+
+/// Which model family a bundle holds (the paper's method and its baselines).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// DynaMind: the goal is the predicted next dynamics.
+    Dynamind,
+    /// Vanilla behaviour cloning: no dynamics, the goal token is zeros.
+    Bc,
+    /// Language-guided: the goal token is the instruction embedding.
+    LanguageGoal,
+}
+
+/// How frames are weighted inside a window (the paper's Fig. 6 ablations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Weighting {
+    /// The learned FrameScorer.
+    Learned,
+    /// Every frame weight 1.
+    Equal,
+    /// Uniform random weights (training and eval only; the runtime refuses it).
+    Random,
+    /// One random frame per window (training and eval only; the runtime refuses it).
+    RandomFrame,
+}
+
+/// The instruction encoder a model was trained with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InstructionEncoder {
+    /// [`crate::instruction::encode`], into `D` buckets.
+    HashV1,
+}
+
+/// The architecture and window sizes of a trained model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSpec {
+    /// Model family.
+    pub variant: Variant,
+    /// Frame weighting inside windows.
+    pub weighting: Weighting,
+    /// Embedding width `D`.
+    pub embed_dim: u16,
+    /// Frames per window `C`.
+    pub window: u16,
+    /// Windows the reasoner sees `K`.
+    pub max_windows: u16,
+    /// Frames the action transformer sees `L`.
+    pub context: u16,
+    /// Camera image height `H` (pixels).
+    pub image_height: u16,
+    /// Camera image width `W` (pixels).
+    pub image_width: u16,
+    /// Number of arm joints; the action is `joints` targets + 1 gripper logit.
+    pub joints: u8,
+    /// Attention heads (both transformers).
+    pub heads: u8,
+    /// Transformer layers (both transformers).
+    pub layers: u8,
+    /// Feed-forward width in the transformers.
+    pub ff_dim: u16,
+    /// Hidden width of the FrameScorer MLP.
+    pub scorer_hidden: u16,
+    /// Output channels of each conv layer of the image encoder (kernel 4, padding 1, ReLU).
+    pub conv_channels: heapless::Vec<u16, 8>,
+    /// Stride of each conv layer.
+    pub conv_strides: heapless::Vec<u8, 8>,
+    /// Instruction encoder.
+    pub instruction_encoder: InstructionEncoder,
+}
+
+/// Why a model spec is unusable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SpecError {
+    /// The field.
+    pub field: &'static str,
+    /// What is allowed.
+    pub allowed: &'static str,
+}
+
+impl core::fmt::Display for SpecError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "model spec field `{}`: allowed {}", self.field, self.allowed)
+    }
+}
+
+impl core::error::Error for SpecError {}
+
+/// Conv kernel size of the image encoder.
+pub const CONV_KERNEL: usize = 4;
+/// Conv padding of the image encoder.
+pub const CONV_PADDING: usize = 1;
+
+impl ModelSpec {
+    /// Width of the action vector `A`.
+    pub fn action_dim(&self) -> usize {
+        usize::from(self.joints) + 1
+    }
+
+    /// Spatial size `(h, w)` after the conv stack.
+    pub fn conv_output_hw(&self) -> (usize, usize) {
+        let mut h = usize::from(self.image_height);
+        let mut w = usize::from(self.image_width);
+        for &s in &self.conv_strides {
+            let s = usize::from(s.max(1));
+            h = (h + 2 * CONV_PADDING).saturating_sub(CONV_KERNEL) / s + 1;
+            w = (w + 2 * CONV_PADDING).saturating_sub(CONV_KERNEL) / s + 1;
+        }
+        (h, w)
+    }
+
+    /// Length of the flattened conv output that the encoder's linear layer reads.
+    pub fn conv_flat_dim(&self) -> usize {
+        let (h, w) = self.conv_output_hw();
+        h * w * usize::from(*self.conv_channels.last().unwrap_or(&3))
+    }
+
+    /// Check the spec is internally consistent.
+    pub fn validate(&self) -> Result<(), SpecError> {
+        let e = |field, allowed| Err(SpecError { field, allowed });
+        if self.embed_dim == 0 || self.embed_dim > 1024 {
+            return e("embed_dim", "1 to 1024");
+        }
+        if self.heads == 0 || self.embed_dim % u16::from(self.heads) != 0 {
+            return e("heads", "a divisor of embed_dim");
+        }
+        if self.window == 0 || self.window > 64 {
+            return e("window", "1 to 64");
+        }
+        if self.max_windows == 0 || self.max_windows > 64 {
+            return e("max_windows", "1 to 64");
+        }
+        if self.context == 0 || self.context > 64 {
+            return e("context", "1 to 64");
+        }
+        if self.image_height < 16 || self.image_width < 16 || self.image_height > 256 || self.image_width > 256 {
+            return e("image_height", "16 to 256 (and image_width)");
+        }
+        if self.joints == 0 || usize::from(self.joints) > crate::MAX_JOINTS {
+            return e("joints", "1 to 8");
+        }
+        if self.layers == 0 || self.layers > 8 {
+            return e("layers", "1 to 8");
+        }
+        if self.ff_dim == 0 || self.scorer_hidden == 0 {
+            return e("ff_dim", "positive (and scorer_hidden)");
+        }
+        if self.conv_channels.is_empty() || self.conv_channels.len() != self.conv_strides.len() {
+            return e("conv_strides", "one stride per conv channel entry, at least one layer");
+        }
+        if self.conv_strides.iter().any(|&s| s == 0 || s > 4) || self.conv_channels.contains(&0) {
+            return e("conv_strides", "strides 1 to 4 and positive channel counts");
+        }
+        let (h, w) = self.conv_output_hw();
+        if h == 0 || w == 0 {
+            return e("conv_strides", "a stack that leaves at least 1x1 pixels");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(feature = "std")]
+pub use manifest::*;
+
+#[cfg(feature = "std")]
+mod manifest {
+    use super::ModelSpec;
+    use serde::{Deserialize, Serialize};
+    use std::path::{Path, PathBuf};
+
+    /// The manifest format this build writes and reads.
+    pub const MANIFEST_FORMAT: u32 = 1;
+    /// The manifest's file name inside a bundle directory.
+    pub const MANIFEST_FILE: &str = "manifest.json";
+
+    /// Numeric precision of a bundle's graphs.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "snake_case")]
+    pub enum Precision {
+        /// Float32 throughout.
+        Fp32,
+        /// Int8 weights and int8 compute where the manifest's quantisation says so.
+        Int8,
+    }
+
+    /// Element type of a graph input or output.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(rename_all = "snake_case")]
+    pub enum DType {
+        /// Unsigned 8-bit.
+        U8,
+        /// Signed 8-bit.
+        I8,
+        /// 32-bit float.
+        F32,
+    }
+
+    /// Which inference stage a graph implements.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+    #[serde(rename_all = "snake_case")]
+    pub enum GraphRole {
+        /// Image → embedding + score, every frame.
+        Frame,
+        /// Instruction + dynamics → next dynamics, when a window closes.
+        Reason,
+        /// Goal + history → action, every frame.
+        Act,
+    }
+
+    /// Name, element type and fixed shape of a graph input or output.
+    #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct TensorInfo {
+        /// ONNX value name.
+        pub name: String,
+        /// Element type.
+        pub dtype: DType,
+        /// Fixed shape.
+        pub shape: Vec<usize>,
+    }
+
+    /// Quantisation parameters of one quantised tensor.
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct QuantParam {
+        /// Name of the tensor (weight or activation) in the graph.
+        pub tensor: String,
+        /// Scale(s): one per tensor, or one per output channel.
+        pub scale: Vec<f32>,
+        /// Zero point(s), same length as `scale`.
+        pub zero_point: Vec<i32>,
+        /// Channel axis for per-channel parameters.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        pub axis: Option<usize>,
+    }
+
+    /// One ONNX file of a bundle.
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct GraphEntry {
+        /// The stage it implements.
+        pub role: GraphRole,
+        /// File name inside the bundle directory.
+        pub file: String,
+        /// Lower-case hex SHA-256 of the file.
+        pub sha256: String,
+        /// Inputs, in graph order.
+        pub inputs: Vec<TensorInfo>,
+        /// Outputs, in graph order.
+        pub outputs: Vec<TensorInfo>,
+        /// Number of weight parameters.
+        pub parameters: u64,
+        /// Quantisation parameters (empty for fp32).
+        #[serde(default)]
+        pub quantisation: Vec<QuantParam>,
+    }
+
+    /// The bundle's `manifest.json`.
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    pub struct Manifest {
+        /// Manifest format version ([`MANIFEST_FORMAT`]).
+        pub format: u32,
+        /// Version of the exporter that wrote it.
+        pub exporter_version: String,
+        /// Precision of the graphs.
+        pub precision: Precision,
+        /// The model spec.
+        pub spec: ModelSpec,
+        /// One entry per graph.
+        pub graphs: Vec<GraphEntry>,
+        /// Where the weights came from (run directory name).
+        pub source: String,
+    }
+
+    /// Why a manifest could not be read.
+    #[derive(Debug)]
+    pub struct ManifestError {
+        /// The manifest file.
+        pub file: PathBuf,
+        /// What was wrong.
+        pub message: String,
+    }
+
+    impl std::fmt::Display for ManifestError {
+        fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+            write!(f, "{}: {}", self.file.display(), self.message)
+        }
+    }
+
+    impl std::error::Error for ManifestError {}
+
+    impl Manifest {
+        /// Read and check `dir/manifest.json` (format, spec, one graph per role at most).
+        pub fn read(dir: &Path) -> Result<Self, ManifestError> {
+            let file = dir.join(MANIFEST_FILE);
+            let err = |message: String| ManifestError { file: file.clone(), message };
+            let text = std::fs::read_to_string(&file).map_err(|e| err(format!("cannot read: {e}")))?;
+            let m: Manifest = serde_json::from_str(&text).map_err(|e| {
+                err(format!("line {}, column {}: {e}", e.line(), e.column()))
+            })?;
+            if m.format != MANIFEST_FORMAT {
+                return Err(err(format!(
+                    "manifest format {} is not supported (this build reads {MANIFEST_FORMAT}); re-export the bundle",
+                    m.format
+                )));
+            }
+            m.spec.validate().map_err(|e| err(e.to_string()))?;
+            for (i, g) in m.graphs.iter().enumerate() {
+                if m.graphs[..i].iter().any(|o| o.role == g.role) {
+                    return Err(err(format!("graphs[{i}]: a second {:?} graph", g.role)));
+                }
+                if g.file.contains('/') || g.file.contains('\\') || g.file.starts_with('.') {
+                    return Err(err(format!(
+                        "graphs[{i}].file {:?}: must be a plain file name inside the bundle",
+                        g.file
+                    )));
+                }
+                if g.sha256.len() != 64 || !g.sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+                    return Err(err(format!("graphs[{i}].sha256: must be 64 hex digits")));
+                }
+            }
+            Ok(m)
+        }
+
+        /// Write `dir/manifest.json` (pretty JSON, stable field order).
+        pub fn write(&self, dir: &Path) -> std::io::Result<()> {
+            let text = serde_json::to_string_pretty(self).map_err(std::io::Error::other)?;
+            std::fs::write(dir.join(MANIFEST_FILE), text + "\n")
+        }
+
+        /// The graph for a role, if the bundle has one.
+        pub fn graph(&self, role: GraphRole) -> Option<&GraphEntry> {
+            self.graphs.iter().find(|g| g.role == role)
+        }
+    }
+
+    impl ModelSpec {
+        /// The inputs and outputs every bundle's graph for `role` must have, in order.
+        pub fn expected_io(&self, role: GraphRole) -> (Vec<TensorInfo>, Vec<TensorInfo>) {
+            use super::io::*;
+            let d = usize::from(self.embed_dim);
+            let k = usize::from(self.max_windows);
+            let l = usize::from(self.context);
+            let a = self.action_dim();
+            let t = |name: &str, dtype, shape: &[usize]| TensorInfo {
+                name: name.to_string(),
+                dtype,
+                shape: shape.to_vec(),
+            };
+            let (h, w) = (usize::from(self.image_height), usize::from(self.image_width));
+            match role {
+                GraphRole::Frame => (
+                    vec![t(IMAGE, DType::U8, &[1, 3, h, w])],
+                    vec![t(EMBEDDING, DType::F32, &[1, d]), t(SCORE, DType::F32, &[1, 1])],
+                ),
+                GraphRole::Reason => (
+                    vec![
+                        t(INSTRUCTION, DType::F32, &[1, d]),
+                        t(DYNAMICS, DType::F32, &[1, k, d]),
+                        t(DYNAMICS_MASK, DType::F32, &[1, k]),
+                    ],
+                    vec![t(NEXT_DYNAMICS, DType::F32, &[1, d])],
+                ),
+                GraphRole::Act => (
+                    vec![
+                        t(GOAL, DType::F32, &[1, d]),
+                        t(FRAMES, DType::F32, &[1, l, d]),
+                        t(ACTIONS, DType::F32, &[1, l, a]),
+                        t(MASK, DType::F32, &[1, l]),
+                    ],
+                    vec![t(ACTION, DType::F32, &[1, a])],
+                ),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// The default demo spec (D = 128, C = 4, K = 16, L = 8, 64×64, 3 joints).
+    pub fn spec() -> ModelSpec {
+        ModelSpec {
+            variant: Variant::Dynamind,
+            weighting: Weighting::Learned,
+            embed_dim: 128,
+            window: 4,
+            max_windows: 16,
+            context: 8,
+            image_height: 64,
+            image_width: 64,
+            joints: 3,
+            heads: 4,
+            layers: 1,
+            ff_dim: 256,
+            scorer_hidden: 64,
+            conv_channels: heapless::Vec::from_slice(&[16, 32, 64, 64]).unwrap(),
+            conv_strides: heapless::Vec::from_slice(&[2, 2, 2, 2]).unwrap(),
+            instruction_encoder: InstructionEncoder::HashV1,
+        }
+    }
+
+    #[test]
+    fn conv_geometry() {
+        let s = spec();
+        s.validate().unwrap();
+        assert_eq!(s.conv_output_hw(), (4, 4));
+        assert_eq!(s.conv_flat_dim(), 1024);
+        let mut lorel = s.clone();
+        lorel.conv_channels = heapless::Vec::from_slice(&[32, 32, 64, 64, 128, 128, 256, 256]).unwrap();
+        lorel.conv_strides = heapless::Vec::from_slice(&[2, 1, 2, 1, 2, 1, 2, 1]).unwrap();
+        assert_eq!(lorel.conv_output_hw(), (2, 2), "64→32→31→15→14→7→6→3→2");
+    }
+
+    #[test]
+    fn inconsistent_specs_are_refused() {
+        let mut s = spec();
+        s.heads = 3;
+        assert_eq!(s.validate().unwrap_err().field, "heads");
+        let mut s = spec();
+        let _ = s.conv_strides.pop();
+        assert_eq!(s.validate().unwrap_err().field, "conv_strides");
+    }
+
+    #[test]
+    fn manifest_json_round_trip_and_checks() {
+        let dir = std::env::temp_dir().join(format!("dm-manifest-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let s = spec();
+        let (inputs, outputs) = s.expected_io(GraphRole::Act);
+        assert_eq!(inputs[2].shape, vec![1, 8, 4]);
+        let m = Manifest {
+            format: MANIFEST_FORMAT,
+            exporter_version: "0.1.0".into(),
+            precision: Precision::Fp32,
+            spec: s,
+            graphs: vec![GraphEntry {
+                role: GraphRole::Act,
+                file: "act.onnx".into(),
+                sha256: "0".repeat(64),
+                inputs,
+                outputs,
+                parameters: 10,
+                quantisation: vec![],
+            }],
+            source: "runs/demo".into(),
+        };
+        m.write(&dir).unwrap();
+        assert_eq!(Manifest::read(&dir).unwrap(), m);
+        let mut bad = m.clone();
+        bad.graphs[0].file = "../escape.onnx".into();
+        bad.write(&dir).unwrap();
+        let e = Manifest::read(&dir).unwrap_err();
+        assert!(e.to_string().contains("graphs[0].file"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

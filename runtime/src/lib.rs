@@ -1,0 +1,1 @@
+//! DynaMind Edge runtime.

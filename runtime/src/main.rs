@@ -1,0 +1,1 @@
+fn main() { eprintln!("dynamind: not built yet"); std::process::exit(2); }
