@@ -1,1 +1,484 @@
-//! Placeholder; filled by its issue.
+//! DynaMind exporter: trained weights (`runs/NAME/`: `model.safetensors`, `spec.json`,
+//! `golden.safetensors`, CONTRACTS.md §2–§3) → a checked ONNX bundle for tract (`manifest.json`
+//! + `frame.onnx`, `reason.onnx`, `act.onnx`), in fp32 or int8.
+//!
+//! Before anything is written every graph is loaded in tract exactly as the runtime loads it,
+//! run on every golden input and compared with the golden outputs: fp32 must match within
+//! [`FP32_MAX_ABS_ERROR`] on every output; int8 reports max/mean error per output and the gripper
+//! agreement and refuses above [`ExportOptions::int8_max_abs_error`]. The bundle is written into
+//! a temporary directory next to the destination and renamed into place, so a failed or
+//! interrupted export never leaves a partial bundle.
+//!
+//! # Int8: forms per layer, and why
+//!
+//! tract 0.23.10 runs int8 only through QOperator ops; QDQ pairs around Conv/MatMul are folded
+//! back to float, DQ→Softmax→Q is folded into a wrong lookup table, Microsoft ops do not load and
+//! mixed u8/s8 convs fail. So:
+//!
+//! | layer | int8 form | why |
+//! |---|---|---|
+//! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
+//! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
+//! | other linears (scorer, projections, q/k/v/o, feed-forward, heads) | see [`quant::Forms`] and the measured table below | |
+//! | LayerNorm, Softmax, attention scores, residual adds | f32 | Softmax/LayerNorm must never sit between Q/DQ in tract 0.23.10 |
+//!
+//! MEASUREMENTS: filled in from `cargo run -p dynamind-exporter --release -- …` (see README
+//! section in the crate docs below).
+#![deny(unsafe_code)]
+#![warn(missing_docs)]
+
+pub mod check;
+mod error;
+pub mod fixture;
+pub mod golden;
+pub mod graphs;
+pub mod onnx;
+pub mod quant;
+pub mod reference;
+pub mod weights;
+
+pub use error::ExportError;
+
+use dynamind_firmware_config::model::{
+    GraphEntry, GraphRole, MANIFEST_FORMAT, Manifest, ModelSpec, Precision,
+};
+use graphs::Calibration;
+use quant::Forms;
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+
+/// The fp32 parity gate: max abs error vs golden on every output.
+pub const FP32_MAX_ABS_ERROR: f32 = 1e-4;
+/// Frames sampled from a calibration data set.
+pub const CALIBRATION_FRAMES: usize = 64;
+
+/// Where int8 activation scales are calibrated from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CalibrationSource {
+    /// A demonstration data set directory (CONTRACTS.md §1): frames of its episodes.
+    Dataset(PathBuf),
+    /// The golden file's frame images (for tests without a data set).
+    GoldenFrames,
+}
+
+/// What to export and how strictly to check it.
+#[derive(Debug, Clone)]
+pub struct ExportOptions {
+    /// fp32 or int8.
+    pub precision: Precision,
+    /// Calibration frames for int8 (required for int8).
+    pub calibration: Option<CalibrationSource>,
+    /// Largest max-abs error vs golden an int8 output may have.
+    pub int8_max_abs_error: f32,
+    /// Smallest fraction of golden ticks whose int8 gripper decision must match.
+    pub int8_min_gripper_agreement: f32,
+    /// Runs per graph for the median latency in the report (0 = skip timing).
+    pub latency_runs: usize,
+    /// Print progress lines to stderr.
+    pub progress: bool,
+    /// Override the per-layer int8 forms (for measurements); `None` = the chosen default.
+    pub forms: Option<Forms>,
+}
+
+impl Default for ExportOptions {
+    fn default() -> Self {
+        ExportOptions {
+            precision: Precision::Fp32,
+            calibration: None,
+            int8_max_abs_error: 0.25,
+            int8_min_gripper_agreement: 0.9,
+            latency_runs: 50,
+            progress: false,
+            forms: None,
+        }
+    }
+}
+
+/// One graph of a finished export.
+#[derive(Debug, Clone)]
+pub struct GraphReport {
+    /// Its stage.
+    pub role: GraphRole,
+    /// File name in the bundle.
+    pub file: String,
+    /// Weight parameters.
+    pub parameters: u64,
+    /// File size in bytes.
+    pub bytes: u64,
+    /// Errors vs golden.
+    pub parity: check::Parity,
+    /// Golden cases checked.
+    pub cases: usize,
+    /// tract median latency (µs), if timed.
+    pub latency_us: Option<f64>,
+}
+
+/// What an export wrote and measured.
+#[derive(Debug, Clone)]
+pub struct Report {
+    /// The bundle directory.
+    pub out_dir: PathBuf,
+    /// The manifest written.
+    pub manifest: Manifest,
+    /// Per graph.
+    pub graphs: Vec<GraphReport>,
+}
+
+impl Report {
+    /// Total size of the graph files in bytes.
+    pub fn total_bytes(&self) -> u64 {
+        self.graphs.iter().map(|g| g.bytes).sum()
+    }
+
+    /// The closing table: graph, parameters, file size, error vs golden, tract median latency.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<7} {:>10} {:>11} {:<44} {:>12}\n",
+            "graph", "params", "size", "max abs err / mean vs golden", "tract median"
+        );
+        for g in &self.graphs {
+            let errs: Vec<String> = g
+                .parity
+                .outputs
+                .iter()
+                .map(|o| format!("{} {:.2e}/{:.2e}", o.name, o.max_abs, o.mean_abs))
+                .collect();
+            let mut e = errs.join(", ");
+            if let Some(a) = g.parity.gripper_agreement {
+                e += &format!(" grip {:.0}%", a * 100.0);
+            }
+            let lat = g
+                .latency_us
+                .map_or("-".to_string(), |us| format!("{us:.0} µs"));
+            s += &format!(
+                "{:<7} {:>10} {:>9} KB {:<44} {:>12}\n",
+                check::role_name(g.role),
+                g.parameters,
+                g.bytes / 1024,
+                e,
+                lat
+            );
+        }
+        s += &format!(
+            "{:?} bundle, {} KB in graph files, {} golden cases\n",
+            self.manifest.precision,
+            self.total_bytes() / 1024,
+            self.graphs.iter().map(|g| g.cases).sum::<usize>()
+        );
+        s
+    }
+}
+
+fn progress(opts: &ExportOptions, msg: &str) {
+    if opts.progress {
+        eprintln!("{msg}");
+    }
+}
+
+/// Frames (u8 `[3, H, W]`) to calibrate on.
+fn calibration_frames(
+    source: &CalibrationSource,
+    spec: &ModelSpec,
+    golden: &golden::Golden,
+) -> Result<Vec<Vec<u8>>, ExportError> {
+    match source {
+        CalibrationSource::GoldenFrames => Ok(golden.cases[&GraphRole::Frame]
+            .iter()
+            .filter_map(|c| match &c.inputs[0] {
+                golden::Value::U8(v) => Some(v.clone()),
+                golden::Value::F32(_) => None,
+            })
+            .collect()),
+        CalibrationSource::Dataset(dir) => {
+            let err = |message: String| ExportError::Calibration {
+                dir: dir.clone(),
+                message,
+            };
+            let index_path = dir.join("index.json");
+            let text = std::fs::read_to_string(&index_path)
+                .map_err(|e| ExportError::io(&index_path, e))?;
+            let index: serde_json::Value = serde_json::from_str(&text)
+                .map_err(|e| err(format!("index.json line {}: {e}", e.line())))?;
+            let (h, w) = (
+                usize::from(spec.image_height),
+                usize::from(spec.image_width),
+            );
+            let files: Vec<String> = index["episodes"]
+                .as_array()
+                .ok_or_else(|| err("index.json: `episodes` is not a list".into()))?
+                .iter()
+                .filter_map(|e| e["file"].as_str().map(str::to_string))
+                .collect();
+            if files.is_empty() {
+                return Err(err("index.json lists no episodes".into()));
+            }
+            let per_file = CALIBRATION_FRAMES.div_ceil(files.len()).max(1);
+            let mut frames = Vec::new();
+            for f in files.iter().take(CALIBRATION_FRAMES) {
+                if f.contains('/') || f.contains("..") {
+                    return Err(err(format!(
+                        "index.json: episode file {f:?} must be a plain name"
+                    )));
+                }
+                let path = dir.join(f);
+                let bytes = std::fs::read(&path).map_err(|e| ExportError::io(&path, e))?;
+                let st = weights::parse(&path, &bytes)?;
+                let v = st
+                    .tensor("frames")
+                    .map_err(|_| err(format!("{f}: no `frames` tensor")))?;
+                let shape = v.shape();
+                if v.dtype() != safetensors::Dtype::U8
+                    || shape.len() != 4
+                    || shape[1..] != [3, h, w]
+                {
+                    return Err(err(format!(
+                        "{f}: `frames` is {:?} {shape:?}, the spec needs U8 [T, 3, {h}, {w}]",
+                        v.dtype()
+                    )));
+                }
+                let t = shape[0];
+                let step = (t / per_file).max(1);
+                for i in (0..t).step_by(step).take(per_file) {
+                    frames.push(v.data()[i * 3 * h * w..(i + 1) * 3 * h * w].to_vec());
+                }
+            }
+            if frames.is_empty() {
+                return Err(err("no frames in the data set".into()));
+            }
+            Ok(frames)
+        }
+    }
+}
+
+fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[Vec<u8>]) -> Calibration {
+    let r = reference::Reference::new(spec, w);
+    let mut conv_max = vec![0f32; spec.conv_channels.len()];
+    for f in frames {
+        let (_, _, m) = r.frame_trace(f);
+        for (a, b) in conv_max.iter_mut().zip(m) {
+            *a = a.max(b);
+        }
+    }
+    Calibration { conv_max }
+}
+
+/// Export `run_dir` to the bundle directory `out_dir` (see the crate docs).
+pub fn export(run_dir: &Path, out_dir: &Path, opts: &ExportOptions) -> Result<Report, ExportError> {
+    let spec = weights::load_spec(run_dir)?;
+    progress(
+        opts,
+        &format!(
+            "spec: {:?}, D={}, {} conv layers",
+            spec.variant,
+            spec.embed_dim,
+            spec.conv_channels.len()
+        ),
+    );
+    let w = weights::load_weights(run_dir, &spec)?;
+    progress(
+        opts,
+        &format!(
+            "weights: {} tensors, {} parameters",
+            w.tensors.len(),
+            w.parameters("")
+        ),
+    );
+    let golden = golden::load(&run_dir.join(weights::GOLDEN_FILE), &spec)?;
+    let forms = opts
+        .forms
+        .unwrap_or_else(|| Forms::for_precision(opts.precision));
+    let cal = if forms.conv == quant::ConvForm::QLinear {
+        let source = opts.calibration.as_ref().ok_or_else(|| {
+            ExportError::Options(
+                "int8 export needs calibration frames (--calibration DATA_DIR)".into(),
+            )
+        })?;
+        let frames = calibration_frames(source, &spec, &golden)?;
+        let cal = calibrate(&spec, &w, &frames);
+        progress(
+            opts,
+            &format!(
+                "calibration: {} frames, conv activation maxima {:?}",
+                frames.len(),
+                cal.conv_max
+            ),
+        );
+        cal
+    } else {
+        Calibration::default()
+    };
+    let precision_name = match opts.precision {
+        Precision::Fp32 => "fp32",
+        Precision::Int8 => "int8",
+    };
+    let mut built = Vec::new();
+    let mut reports = Vec::new();
+    for role in golden::roles(&spec) {
+        let name = check::role_name(role);
+        let b = match role {
+            GraphRole::Frame => graphs::frame(&spec, &w, forms, &cal),
+            GraphRole::Reason => graphs::reason(&spec, &w, forms),
+            GraphRole::Act => graphs::act(&spec, &w, forms),
+        };
+        let plan = check::load(role, &b.onnx)?;
+        let cases = &golden.cases[&role];
+        let parity = check::parity(&plan, &spec, role, cases)?;
+        let bound = match opts.precision {
+            Precision::Fp32 => FP32_MAX_ABS_ERROR,
+            Precision::Int8 => opts.int8_max_abs_error,
+        };
+        for o in &parity.outputs {
+            // NaN errors must be refused too, hence not `o.max_abs > bound`.
+            if o.max_abs.is_nan() || o.max_abs > bound {
+                return Err(ExportError::Parity {
+                    graph: name,
+                    output: o.name.clone(),
+                    max_abs_err: o.max_abs,
+                    bound,
+                    precision: precision_name,
+                });
+            }
+        }
+        if opts.precision == Precision::Int8
+            && let Some(a) = parity.gripper_agreement
+            && a < opts.int8_min_gripper_agreement
+        {
+            return Err(ExportError::Parity {
+                graph: name,
+                output: format!("action (gripper agreement {:.0}%)", a * 100.0),
+                max_abs_err: 1.0 - a,
+                bound: 1.0 - opts.int8_min_gripper_agreement,
+                precision: precision_name,
+            });
+        }
+        let latency_us = match opts.latency_runs {
+            0 => None,
+            n => Some(check::median_latency_us(&plan, &spec, role, &cases[0], n)?),
+        };
+        progress(
+            opts,
+            &format!(
+                "{name}: {} cases, max abs err {}, median {:.0} µs",
+                cases.len(),
+                parity
+                    .outputs
+                    .iter()
+                    .map(|o| format!("{} {:.2e}", o.name, o.max_abs))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                latency_us.unwrap_or(f64::NAN)
+            ),
+        );
+        reports.push(GraphReport {
+            role,
+            file: format!("{name}.onnx"),
+            parameters: b.parameters,
+            bytes: b.onnx.len() as u64,
+            parity,
+            cases: cases.len(),
+            latency_us,
+        });
+        built.push((role, b));
+    }
+    let manifest = Manifest {
+        format: MANIFEST_FORMAT,
+        exporter_version: env!("CARGO_PKG_VERSION").to_string(),
+        precision: opts.precision,
+        spec: spec.clone(),
+        graphs: built
+            .iter()
+            .map(|(role, b)| {
+                let (inputs, outputs) = spec.expected_io(*role);
+                GraphEntry {
+                    role: *role,
+                    file: format!("{}.onnx", check::role_name(*role)),
+                    sha256: hex(&Sha256::digest(&b.onnx)),
+                    inputs,
+                    outputs,
+                    parameters: b.parameters,
+                    quantisation: b.quantisation.clone(),
+                }
+            })
+            .collect(),
+        source: run_dir.file_name().map_or_else(
+            || run_dir.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        ),
+    };
+    write_atomically(out_dir, &manifest, &built)?;
+    progress(opts, &format!("wrote {}", out_dir.display()));
+    Ok(Report {
+        out_dir: out_dir.to_path_buf(),
+        manifest,
+        graphs: reports,
+    })
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Write the bundle into a sibling temporary directory, then rename it over `out_dir`.
+fn write_atomically(
+    out_dir: &Path,
+    manifest: &Manifest,
+    built: &[(GraphRole, graphs::Built)],
+) -> Result<(), ExportError> {
+    let name = out_dir
+        .file_name()
+        .ok_or_else(|| {
+            ExportError::Options(format!("{}: not a directory name", out_dir.display()))
+        })?
+        .to_string_lossy()
+        .into_owned();
+    let parent = match out_dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| ExportError::io(&parent, e))?;
+    if out_dir.exists()
+        && !out_dir
+            .join(dynamind_firmware_config::model::MANIFEST_FILE)
+            .is_file()
+    {
+        let empty = std::fs::read_dir(out_dir)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false);
+        if !empty {
+            return Err(ExportError::Options(format!(
+                "{}: exists and is not a bundle (no manifest.json); refusing to replace it",
+                out_dir.display()
+            )));
+        }
+    }
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| ExportError::io(&tmp, e))?;
+        }
+        std::fs::create_dir(&tmp).map_err(|e| ExportError::io(&tmp, e))?;
+        for (role, b) in built {
+            let p = tmp.join(format!("{}.onnx", check::role_name(*role)));
+            std::fs::write(&p, &b.onnx).map_err(|e| ExportError::io(&p, e))?;
+        }
+        manifest
+            .write(&tmp)
+            .map_err(|e| ExportError::io(tmp.join("manifest.json"), e))?;
+        // Replace an older bundle: move it aside first so the rename below cannot fail on a
+        // non-empty directory, and remove it only once the new bundle is in place.
+        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+        let had_old = out_dir.exists();
+        if had_old {
+            std::fs::rename(out_dir, &old).map_err(|e| ExportError::io(out_dir, e))?;
+        }
+        std::fs::rename(&tmp, out_dir).map_err(|e| ExportError::io(out_dir, e))?;
+        if had_old {
+            std::fs::remove_dir_all(&old).map_err(|e| ExportError::io(&old, e))?;
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result
+}

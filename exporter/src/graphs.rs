@@ -1,0 +1,457 @@
+//! The three inference graphs (frame, reason, act) as ONNX, in fp32 or with int8 layers, with
+//! fixed shapes and the input/output names of `ModelSpec::expected_io`.
+//!
+//! Tokens are kept as rank-2 `[N, D]` tensors (batch 1 is dropped inside the graph) so every
+//! linear layer is one plain MatMul that tract maps to a single GEMM.
+
+use crate::onnx::{Attr, Builder};
+use crate::quant::{self, ConvForm, Forms, LinearForm};
+use crate::weights::Weights;
+use dynamind_firmware_config::model::{
+    CONV_KERNEL, CONV_PADDING, GraphRole, ModelSpec, QuantParam, Weighting,
+};
+
+/// A built graph: the ONNX bytes, its parameter count and its quantisation parameters.
+pub struct Built {
+    /// Serialised ModelProto.
+    pub onnx: Vec<u8>,
+    /// Number of weight parameters in the file.
+    pub parameters: u64,
+    /// Quantisation parameters of every quantised tensor.
+    pub quantisation: Vec<QuantParam>,
+}
+
+/// Per-conv-layer activation maxima (after ReLU) measured on calibration frames.
+#[derive(Debug, Clone, Default)]
+pub struct Calibration {
+    /// One value per conv layer.
+    pub conv_max: Vec<f32>,
+}
+
+struct G<'a> {
+    b: Builder,
+    w: &'a Weights,
+    spec: &'a ModelSpec,
+    forms: Forms,
+    q: Vec<QuantParam>,
+}
+
+impl<'a> G<'a> {
+    fn new(w: &'a Weights, spec: &'a ModelSpec, forms: Forms) -> Self {
+        G {
+            b: Builder::default(),
+            w,
+            spec,
+            forms,
+            q: Vec::new(),
+        }
+    }
+
+    fn d(&self) -> usize {
+        usize::from(self.spec.embed_dim)
+    }
+
+    /// `x [n, din] · W + b` in the given form.
+    fn linear(&mut self, x: &str, name: &str, form: LinearForm) -> String {
+        let wt = self.w.get(&format!("{name}.weight"));
+        let bs = self.w.get(&format!("{name}.bias"));
+        let (din, dout) = (wt.shape[0], wt.shape[1]);
+        let bias = self
+            .b
+            .weight_f32(&format!("{name}.bias"), &[dout], &bs.data);
+        match form {
+            LinearForm::Float => {
+                let w = self
+                    .b
+                    .weight_f32(&format!("{name}.weight"), &[din, dout], &wt.data);
+                let y = self.b.op("MatMul", &[x, &w], vec![]);
+                self.b.op("Add", &[&y, &bias], vec![])
+            }
+            LinearForm::DynamicInt8 => {
+                // Activations: DynamicQuantizeLinear (u8, per-tensor, per run). Weights: u8 with a
+                // common zero point 128 and per-column scales, so MatMulInteger sees u8×u8 with
+                // scalar zero points (tract's integer einsum) and the per-column scale is a plain
+                // f32 multiply afterwards.
+                let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
+                let wname = format!("{name}.weight_quantized");
+                self.q.push(QuantParam {
+                    tensor: wname.clone(),
+                    scale: scales.clone(),
+                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
+                    axis: Some(1),
+                });
+                let w = self.b.weight_u8(&wname, &[din, dout], wq);
+                let wzp = self.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+                let dq = self.b.op_multi("DynamicQuantizeLinear", &[x], 3);
+                let acc = self
+                    .b
+                    .op("MatMulInteger", &[&dq[0], &w, &dq[2], &wzp], vec![]);
+                let accf = self.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
+                let y = self.b.op("Mul", &[&accf, &dq[1]], vec![]);
+                let s = self.b.const_f32("w_scale", &[dout], &scales);
+                let y = self.b.op("Mul", &[&y, &s], vec![]);
+                self.b.op("Add", &[&y, &bias], vec![])
+            }
+        }
+    }
+
+    fn layer_norm(&mut self, x: &str, name: &str) -> String {
+        let d = self.d();
+        let g = self.b.weight_f32(
+            &format!("{name}.gamma"),
+            &[d],
+            &self.w.get(&format!("{name}.gamma")).data,
+        );
+        let be = self.b.weight_f32(
+            &format!("{name}.beta"),
+            &[d],
+            &self.w.get(&format!("{name}.beta")).data,
+        );
+        self.b.op(
+            "LayerNormalization",
+            &[x, &g, &be],
+            vec![
+                ("axis", Attr::Int(-1)),
+                ("epsilon", Attr::Float(crate::reference::LN_EPS)),
+            ],
+        )
+    }
+
+    /// One pre-norm block over `x [n, D]` with one memory token `mem [1, D]`.
+    fn block(&mut self, x: &str, n: usize, prefix: &str, mem: &str) -> String {
+        let d = self.d();
+        let h = usize::from(self.spec.heads);
+        let dh = d / h;
+        let (n_i, h_i, dh_i, d_i) = (n as i64, h as i64, dh as i64, d as i64);
+        let af = self.forms.attention;
+        let y = self.layer_norm(x, &format!("{prefix}.ln1"));
+        let q = self.linear(&y, &format!("{prefix}.self_attn.q"), af);
+        let k = self.linear(&y, &format!("{prefix}.self_attn.k"), af);
+        let v = self.linear(&y, &format!("{prefix}.self_attn.v"), af);
+        let q = self.b.reshape(&q, &[n_i, h_i, dh_i]);
+        let q = self.b.op(
+            "Transpose",
+            &[&q],
+            vec![("perm", Attr::Ints(vec![1, 0, 2]))],
+        );
+        let k = self.b.reshape(&k, &[n_i, h_i, dh_i]);
+        let k = self.b.op(
+            "Transpose",
+            &[&k],
+            vec![("perm", Attr::Ints(vec![1, 2, 0]))],
+        );
+        let v = self.b.reshape(&v, &[n_i, h_i, dh_i]);
+        let v = self.b.op(
+            "Transpose",
+            &[&v],
+            vec![("perm", Attr::Ints(vec![1, 0, 2]))],
+        );
+        // Scores stay in float: tract 0.23.10 folds DQ→Softmax→Q into a wrong lookup table.
+        let s = self.b.op("MatMul", &[&q, &k], vec![]);
+        let scale = self
+            .b
+            .const_f32("attn_scale", &[], &[1.0 / (dh as f32).sqrt()]);
+        let s = self.b.op("Mul", &[&s, &scale], vec![]);
+        let mut causal = vec![0f32; n * n];
+        for i in 0..n {
+            for j in i + 1..n {
+                causal[i * n + j] = -1e9;
+            }
+        }
+        let m = self.b.const_f32("causal", &[n, n], &causal);
+        let s = self.b.op("Add", &[&s, &m], vec![]);
+        let p = self.b.op("Softmax", &[&s], vec![("axis", Attr::Int(-1))]);
+        let c = self.b.op("MatMul", &[&p, &v], vec![]);
+        let c = self.b.op(
+            "Transpose",
+            &[&c],
+            vec![("perm", Attr::Ints(vec![1, 0, 2]))],
+        );
+        let c = self.b.reshape(&c, &[n_i, d_i]);
+        let o = self.linear(&c, &format!("{prefix}.self_attn.o"), af);
+        let x = self.b.op("Add", &[x, &o], vec![]);
+        // Cross-attention to one memory token: its softmax is exactly 1, so the block adds the
+        // memory's value projection to every token (q/k/LN2 cancel; see reference.rs).
+        let mv = self.linear(mem, &format!("{prefix}.cross_attn.v"), af);
+        let mo = self.linear(&mv, &format!("{prefix}.cross_attn.o"), af);
+        let x = self.b.op("Add", &[&x, &mo], vec![]);
+        let ff = self.forms.feed_forward;
+        let y = self.layer_norm(&x, &format!("{prefix}.ln3"));
+        let f = self.linear(&y, &format!("{prefix}.ff1"), ff);
+        let f = self.b.op("Relu", &[&f], vec![]);
+        let f = self.linear(&f, &format!("{prefix}.ff2"), ff);
+        self.b.op("Add", &[&x, &f], vec![])
+    }
+
+    fn finish(self, role: GraphRole) -> Built {
+        let parameters = self.b.parameters;
+        Built {
+            onnx: self.b.finish(&format!("{role:?}").to_lowercase()),
+            parameters,
+            quantisation: self.q,
+        }
+    }
+}
+
+/// Build the frame graph: u8 image → embedding, score.
+pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> Built {
+    let mut g = G::new(w, spec, forms);
+    let (inputs, outputs) = spec.expected_io(GraphRole::Frame);
+    let image = g.b.input(&inputs[0]);
+    let mut c_in = 3usize;
+    let pads = Attr::Ints(vec![CONV_PADDING as i64; 4]);
+    let kernel = || Attr::Ints(vec![CONV_KERNEL as i64; 2]);
+    let flat = spec.conv_flat_dim() as i64;
+    let x_flat: String;
+    // `fc_input` carries the u8 conv output's scale when the conv stack ends quantised.
+    let mut fc_input_scale: Option<f32> = None;
+    match forms.conv {
+        ConvForm::Float => {
+            let x = g.b.op("Cast", &[&image], vec![("to", Attr::Int(1))]);
+            let s = g.b.const_f32("pix_scale", &[], &[127.5]);
+            let one = g.b.const_f32("one", &[], &[1.0]);
+            let x = g.b.op("Div", &[&x, &s], vec![]);
+            let mut x = g.b.op("Sub", &[&x, &one], vec![]);
+            for (i, (&co, &st)) in spec
+                .conv_channels
+                .iter()
+                .zip(&spec.conv_strides)
+                .enumerate()
+            {
+                let co = usize::from(co);
+                let wt = &w.get(&format!("encoder.convs.{i}.weight")).data;
+                let wn =
+                    g.b.weight_f32(&format!("encoder.convs.{i}.weight"), &[co, c_in, 4, 4], wt);
+                let bn = g.b.weight_f32(
+                    &format!("encoder.convs.{i}.bias"),
+                    &[co],
+                    &w.get(&format!("encoder.convs.{i}.bias")).data,
+                );
+                let y = g.b.op(
+                    "Conv",
+                    &[&x, &wn, &bn],
+                    vec![
+                        ("kernel_shape", kernel()),
+                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
+                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
+                    ],
+                );
+                x = g.b.op("Relu", &[&y], vec![]);
+                c_in = co;
+            }
+            let _ = pads;
+            x_flat = g.b.reshape(&x, &[1, flat]);
+        }
+        ConvForm::QLinear => {
+            // The u8 image is already the quantised input: value v stands for (v − 128)/127.5,
+            // which is the contract's v/127.5 − 1 shifted by half a step; the bias absorbs the shift
+            // (exact away from the zero padding).
+            let mut x = image.clone();
+            let mut x_scale = 1.0f32 / 127.5;
+            let mut x_zp: u8 = 128;
+            let shift = 0.5f32 / 127.5;
+            for (i, (&co, &st)) in spec
+                .conv_channels
+                .iter()
+                .zip(&spec.conv_strides)
+                .enumerate()
+            {
+                let co = usize::from(co);
+                let wt = &w.get(&format!("encoder.convs.{i}.weight")).data;
+                let bs = &w.get(&format!("encoder.convs.{i}.bias")).data;
+                let per = c_in * CONV_KERNEL * CONV_KERNEL;
+                let (wq, w_scales) = quant::per_row_u8(wt, co, per);
+                let y_max = cal.conv_max.get(i).copied().unwrap_or(1.0).max(1e-6);
+                let y_scale = y_max / 255.0;
+                let bias_q: Vec<i32> = (0..co)
+                    .map(|o| {
+                        let mut b = bs[o];
+                        if i == 0 {
+                            b += shift * wt[o * per..(o + 1) * per].iter().sum::<f32>();
+                        }
+                        (b / (x_scale * w_scales[o])).round() as i32
+                    })
+                    .collect();
+                let wname = format!("encoder.convs.{i}.weight_quantized");
+                g.q.push(QuantParam {
+                    tensor: wname.clone(),
+                    scale: w_scales.clone(),
+                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
+                    axis: Some(0),
+                });
+                g.q.push(QuantParam {
+                    tensor: format!("encoder.convs.{i}.output"),
+                    scale: vec![y_scale],
+                    zero_point: vec![0],
+                    axis: None,
+                });
+                let wn = g.b.weight_u8(&wname, &[co, c_in, 4, 4], wq);
+                g.b.parameters += co as u64; // the bias, stored as i32
+                let bn =
+                    g.b.const_i32(&format!("encoder.convs.{i}.bias_quantized"), &[co], &bias_q);
+                let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
+                let ws = g.b.const_f32("w_scale", &[co], &w_scales);
+                let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+                let ys = g.b.const_f32("y_scale", &[], &[y_scale]);
+                let yz = g.b.const_u8("y_zp", &[], &[0]);
+                // Output zero point 0 on u8: the saturation at 0 is the ReLU.
+                x = g.b.op(
+                    "QLinearConv",
+                    &[&x, &xs, &xz, &wn, &ws, &wz, &ys, &yz, &bn],
+                    vec![
+                        ("kernel_shape", kernel()),
+                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
+                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
+                    ],
+                );
+                x_scale = y_scale;
+                x_zp = 0;
+                c_in = co;
+            }
+            let _ = (pads, x_zp);
+            let xr = g.b.reshape(&x, &[1, flat]);
+            if forms.encoder_fc == LinearForm::DynamicInt8 {
+                x_flat = xr;
+                fc_input_scale = Some(x_scale);
+            } else {
+                let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                let xz = g.b.const_u8("x_zp", &[], &[0]);
+                x_flat = g.b.op("DequantizeLinear", &[&xr, &xs, &xz], vec![]);
+            }
+        }
+    }
+    let emb_name = outputs[0].name.clone();
+    let e = match fc_input_scale {
+        // Static int8: the conv stack already produced u8 with a known scale (zero point 0).
+        Some(a_scale) => {
+            let wt = w.get("encoder.fc.weight");
+            let (din, dout) = (wt.shape[0], wt.shape[1]);
+            let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
+            g.q.push(QuantParam {
+                tensor: "encoder.fc.weight_quantized".into(),
+                scale: scales.clone(),
+                zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
+                axis: Some(1),
+            });
+            let wn =
+                g.b.weight_u8("encoder.fc.weight_quantized", &[din, dout], wq);
+            let bias =
+                g.b.weight_f32("encoder.fc.bias", &[dout], &w.get("encoder.fc.bias").data);
+            let az = g.b.const_u8("a_zp", &[], &[0]);
+            let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+            let acc = g.b.op("MatMulInteger", &[&x_flat, &wn, &az, &wz], vec![]);
+            let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
+            let s: Vec<f32> = scales.iter().map(|s| s * a_scale).collect();
+            let sn = g.b.const_f32("scale", &[dout], &s);
+            let y = g.b.op("Mul", &[&accf, &sn], vec![]);
+            g.b.op("Add", &[&y, &bias], vec![])
+        }
+        None => g.linear(&x_flat, "encoder.fc", forms.encoder_fc),
+    };
+    g.b.op_to("Identity", &[&e], &emb_name, vec![]);
+    if spec.weighting == Weighting::Equal {
+        // Equal weighting: every frame weighs 1 (the scorer's weights are not used).
+        let one = g.b.const_f32("one", &[1, 1], &[1.0]);
+        g.b.op_to("Identity", &[&one], &outputs[1].name, vec![]);
+    } else {
+        let h = g.linear(&e, "scorer.fc1", forms.scorer);
+        let h = g.b.op("Relu", &[&h], vec![]);
+        let s = g.linear(&h, "scorer.fc2", forms.scorer);
+        g.b.op_to("Sigmoid", &[&s], &outputs[1].name, vec![]);
+    }
+    g.b.output(&outputs[0]);
+    g.b.output(&outputs[1]);
+    g.finish(GraphRole::Frame)
+}
+
+/// Build the reason graph: instruction, dynamics, mask → next dynamics at the last valid token.
+pub fn reason(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
+    let mut g = G::new(w, spec, forms);
+    let (inputs, outputs) = spec.expected_io(GraphRole::Reason);
+    let d = g.d();
+    let k = usize::from(spec.max_windows);
+    let instr = g.b.input(&inputs[0]);
+    let dynamics = g.b.input(&inputs[1]);
+    let mask = g.b.input(&inputs[2]);
+    let pf = forms.projections;
+    let q = g.linear(&instr, "reasoner.instr_proj", pf);
+    let hs = g.b.reshape(&dynamics, &[k as i64, d as i64]);
+    let x = g.b.op("Concat", &[&q, &hs], vec![("axis", Attr::Int(0))]);
+    let pos =
+        g.b.weight_f32("reasoner.pos", &[k + 1, d], &w.get("reasoner.pos").data);
+    let mut x = g.b.op("Add", &[&x, &pos], vec![]);
+    for b in 0..usize::from(spec.layers) {
+        x = g.block(&x, k + 1, &format!("reasoner.blocks.{b}"), &q);
+    }
+    // One-hot of the last valid token from the left-aligned mask: [1, m] − [m, 0].
+    let one = g.b.const_f32("one", &[1, 1], &[1.0]);
+    let zero = g.b.const_f32("zero", &[1, 1], &[0.0]);
+    let a =
+        g.b.op("Concat", &[&one, &mask], vec![("axis", Attr::Int(1))]);
+    let bb =
+        g.b.op("Concat", &[&mask, &zero], vec![("axis", Attr::Int(1))]);
+    let sel = g.b.op("Sub", &[&a, &bb], vec![]);
+    let last = g.b.op("MatMul", &[&sel, &x], vec![]);
+    let y = g.layer_norm(&last, "reasoner.ln_f");
+    let y = g.linear(&y, "reasoner.head", pf);
+    g.b.op_to("Identity", &[&y], &outputs[0].name, vec![]);
+    g.b.output(&outputs[0]);
+    g.finish(GraphRole::Reason)
+}
+
+/// Build the act graph: goal, frames, actions, mask → action at the newest frame token.
+pub fn act(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
+    let mut g = G::new(w, spec, forms);
+    let (inputs, outputs) = spec.expected_io(GraphRole::Act);
+    let d = g.d();
+    let l = usize::from(spec.context);
+    let a = spec.action_dim();
+    let (l_i, d_i) = (l as i64, d as i64);
+    let goal = g.b.input(&inputs[0]);
+    let frames = g.b.input(&inputs[1]);
+    let actions = g.b.input(&inputs[2]);
+    let mask = g.b.input(&inputs[3]);
+    let pf = forms.projections;
+    let gp = g.linear(&goal, "actor.goal_proj", pf);
+    let fr = g.b.reshape(&frames, &[l_i, d_i]);
+    let ac = g.b.reshape(&actions, &[l_i, a as i64]);
+    let ts =
+        g.b.weight_f32("actor.timestep", &[l, d], &w.get("actor.timestep").data);
+    let f = g.linear(&fr, "actor.frame_proj", pf);
+    let f = g.b.op("Add", &[&f, &ts], vec![]);
+    let u = g.linear(&ac, "actor.action_proj", pf);
+    let u = g.b.op("Add", &[&u, &ts], vec![]);
+    let f3 = g.b.reshape(&f, &[l_i, 1, d_i]);
+    let u3 = g.b.reshape(&u, &[l_i, 1, d_i]);
+    let fu = g.b.op("Concat", &[&f3, &u3], vec![("axis", Attr::Int(1))]);
+    let fu = g.b.reshape(&fu, &[2 * l_i, d_i]);
+    let s = g.b.op("Concat", &[&gp, &fu], vec![("axis", Attr::Int(0))]);
+    let mut s = g.layer_norm(&s, "actor.ln_in");
+    for b in 0..usize::from(spec.layers) {
+        s = g.block(&s, 2 * l + 1, &format!("actor.blocks.{b}"), &gp);
+    }
+    // One-hot of the newest valid slot, [m_0..m_{L-1}] − [m_1..m_{L-1}, 0], scattered onto the
+    // frame tokens (position 2i+1) by a constant [L, 2L+1] matrix.
+    let zero = g.b.const_f32("zero", &[1, 1], &[0.0]);
+    let mut shift = vec![0f32; l * l];
+    for i in 1..l {
+        shift[i * l + (i - 1)] = 1.0;
+    }
+    let sh = g.b.const_f32("shift", &[l, l], &shift);
+    let next = g.b.op("MatMul", &[&mask, &sh], vec![]);
+    let _ = zero;
+    let sel = g.b.op("Sub", &[&mask, &next], vec![]);
+    let mut scatter = vec![0f32; l * (2 * l + 1)];
+    for i in 0..l {
+        scatter[i * (2 * l + 1) + 2 * i + 1] = 1.0;
+    }
+    let sc = g.b.const_f32("scatter", &[l, 2 * l + 1], &scatter);
+    let sel = g.b.op("MatMul", &[&sel, &sc], vec![]);
+    let tok = g.b.op("MatMul", &[&sel, &s], vec![]);
+    let y = g.layer_norm(&tok, "actor.ln_f");
+    let y = g.linear(&y, "actor.head", pf);
+    g.b.op_to("Identity", &[&y], &outputs[0].name, vec![]);
+    g.b.output(&outputs[0]);
+    g.finish(GraphRole::Act)
+}

@@ -1,0 +1,137 @@
+//! Int8 forms per layer kind and the weight quantisers (see the crate docs for the measurements
+//! behind the choice).
+
+use dynamind_firmware_config::model::Precision;
+
+/// Zero point of every u8 weight: symmetric ±127 around 128, so a u8×u8 integer kernel with
+/// scalar zero points serves per-channel scales (tract 0.23.10 refuses mixed u8/s8 convs).
+pub const WEIGHT_ZERO_POINT: u8 = 128;
+
+/// How a linear layer is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinearForm {
+    /// f32 MatMul.
+    Float,
+    /// DynamicQuantizeLinear on the activation + MatMulInteger with u8 per-column weights.
+    DynamicInt8,
+}
+
+/// How the conv stack is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvForm {
+    /// f32 Conv + Relu.
+    Float,
+    /// QLinearConv chain on u8 activations with calibrated static scales.
+    QLinear,
+}
+
+/// The form of each layer kind in a bundle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Forms {
+    /// Image encoder convs.
+    pub conv: ConvForm,
+    /// Image encoder fully connected layer.
+    pub encoder_fc: LinearForm,
+    /// FrameScorer MLP.
+    pub scorer: LinearForm,
+    /// Attention projections (q, k, v, o, cross v/o).
+    pub attention: LinearForm,
+    /// Feed-forward layers.
+    pub feed_forward: LinearForm,
+    /// Input projections and heads.
+    pub projections: LinearForm,
+}
+
+impl Forms {
+    /// Every layer in f32.
+    pub const FP32: Forms = Forms {
+        conv: ConvForm::Float,
+        encoder_fc: LinearForm::Float,
+        scorer: LinearForm::Float,
+        attention: LinearForm::Float,
+        feed_forward: LinearForm::Float,
+        projections: LinearForm::Float,
+    };
+
+    /// Every conv and linear layer in int8 compute.
+    pub const ALL_INT8: Forms = Forms {
+        conv: ConvForm::QLinear,
+        encoder_fc: LinearForm::DynamicInt8,
+        scorer: LinearForm::DynamicInt8,
+        attention: LinearForm::DynamicInt8,
+        feed_forward: LinearForm::DynamicInt8,
+        projections: LinearForm::DynamicInt8,
+    };
+
+    /// The forms a precision uses.
+    pub fn for_precision(p: Precision) -> Forms {
+        match p {
+            Precision::Fp32 => Forms::FP32,
+            Precision::Int8 => Forms::ALL_INT8,
+        }
+    }
+}
+
+fn quantise_group(values: &[f32]) -> (f32, impl Fn(f32) -> u8) {
+    let max = values.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
+    (scale, move |v: f32| {
+        ((v / scale).round().clamp(-127.0, 127.0) as i32 + i32::from(WEIGHT_ZERO_POINT)) as u8
+    })
+}
+
+/// Quantise `w [rows, cols]` per column (a linear layer's output channel) to u8 around 128.
+pub fn per_column_u8(w: &[f32], rows: usize, cols: usize) -> (Vec<u8>, Vec<f32>) {
+    let mut out = vec![0u8; rows * cols];
+    let mut scales = Vec::with_capacity(cols);
+    for c in 0..cols {
+        let col: Vec<f32> = (0..rows).map(|r| w[r * cols + c]).collect();
+        let (s, q) = quantise_group(&col);
+        for r in 0..rows {
+            out[r * cols + c] = q(col[r]);
+        }
+        scales.push(s);
+    }
+    (out, scales)
+}
+
+/// Quantise `w [rows, per_row]` per row (a conv's output channel) to u8 around 128.
+pub fn per_row_u8(w: &[f32], rows: usize, per_row: usize) -> (Vec<u8>, Vec<f32>) {
+    let mut out = Vec::with_capacity(rows * per_row);
+    let mut scales = Vec::with_capacity(rows);
+    for row in w.chunks_exact(per_row).take(rows) {
+        let (s, q) = quantise_group(row);
+        out.extend(row.iter().map(|&v| q(v)));
+        scales.push(s);
+    }
+    (out, scales)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn per_column_round_trip_is_within_half_a_step() {
+        let w = [0.5f32, -1.0, 0.25, 0.1, -0.5, 2.0];
+        let (q, s) = per_column_u8(&w, 3, 2);
+        assert_eq!(s.len(), 2);
+        assert!(
+            (s[1] - 2.0 / 127.0).abs() < 1e-9,
+            "column max 2.0 → scale 2/127"
+        );
+        for r in 0..3 {
+            for c in 0..2 {
+                let back = (f32::from(q[r * 2 + c]) - 128.0) * s[c];
+                assert!((back - w[r * 2 + c]).abs() <= s[c] / 2.0 + 1e-7);
+            }
+        }
+    }
+
+    #[test]
+    fn all_zero_rows_do_not_divide_by_zero() {
+        let (q, s) = per_row_u8(&[0.0; 8], 2, 4);
+        assert_eq!(s, vec![1.0, 1.0]);
+        assert!(q.iter().all(|&v| v == 128));
+    }
+}

@@ -1,0 +1,434 @@
+//! End-to-end exports of random-weight fixture runs, and every bad input the issue lists.
+
+use dynamind_exporter::fixture::{
+    random_run, random_weights, tiny_spec, write_safetensors, write_weights,
+};
+use dynamind_exporter::golden::{self, Value};
+use dynamind_exporter::weights::{GOLDEN_FILE, MODEL_FILE, SPEC_FILE};
+use dynamind_exporter::{CalibrationSource, ExportError, ExportOptions, check, export};
+use dynamind_firmware_config::model::{GraphRole, Manifest, ModelSpec, Precision, Variant};
+use sha2::{Digest, Sha256};
+use std::path::Path;
+
+fn opts(precision: Precision) -> ExportOptions {
+    ExportOptions {
+        precision,
+        calibration: Some(CalibrationSource::GoldenFrames),
+        latency_runs: 3,
+        ..ExportOptions::default()
+    }
+}
+
+fn run_dir(tmp: &Path, spec: &ModelSpec, seed: u64) -> std::path::PathBuf {
+    let run = tmp.join("runs").join("tiny");
+    random_run(&run, spec, seed).unwrap();
+    run
+}
+
+/// Load each bundle graph from disk in tract and compare every golden case independently of
+/// `export`'s own gate.
+fn check_bundle_against_golden(run: &Path, bundle: &Path, bound: f32) -> Manifest {
+    let m = Manifest::read(bundle).unwrap();
+    let g = golden::load(&run.join(GOLDEN_FILE), &m.spec).unwrap();
+    for entry in &m.graphs {
+        let bytes = std::fs::read(bundle.join(&entry.file)).unwrap();
+        let hex: String = Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(hex, entry.sha256, "{}: manifest SHA-256", entry.file);
+        let (ins, outs) = m.spec.expected_io(entry.role);
+        assert_eq!(entry.inputs, ins);
+        assert_eq!(entry.outputs, outs);
+        let plan = check::load(entry.role, &bytes).unwrap();
+        let cases = &g.cases[&entry.role];
+        assert!(!cases.is_empty());
+        for case in cases {
+            let got = check::run(&plan, &m.spec, entry.role, case).unwrap();
+            for (o, (a, b)) in got.iter().zip(&case.outputs).enumerate() {
+                assert_eq!(a.len(), b.len());
+                let err = a
+                    .iter()
+                    .zip(b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    err <= bound,
+                    "{} output {o}: max abs err {err} > {bound}",
+                    entry.file
+                );
+            }
+        }
+    }
+    m
+}
+
+#[test]
+fn fp32_bundle_matches_reference_golden_within_1e4() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_spec();
+    let run = run_dir(tmp.path(), &spec, 7);
+    let out = tmp.path().join("bundles").join("tiny");
+    let report = export(&run, &out, &opts(Precision::Fp32)).unwrap();
+    assert_eq!(report.graphs.len(), 3);
+    for g in &report.graphs {
+        for o in &g.parity.outputs {
+            assert!(o.max_abs <= 1e-4, "{}: {}", o.name, o.max_abs);
+        }
+    }
+    let m = check_bundle_against_golden(&run, &out, 1e-4);
+    assert_eq!(m.precision, Precision::Fp32);
+    assert_eq!(m.spec, spec);
+    assert_eq!(m.source, "tiny");
+    assert!(m.graphs.iter().all(|g| g.quantisation.is_empty()));
+    // The golden's actions are not all identical: the graphs really depend on their inputs.
+    let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+    let acts = &g.cases[&GraphRole::Act];
+    assert!(acts.windows(2).any(|w| w[0].outputs != w[1].outputs));
+    let table = report.table();
+    assert!(
+        table.contains("frame") && table.contains("reason") && table.contains("act"),
+        "{table}"
+    );
+    // No temporary directories are left next to the bundle.
+    let siblings: Vec<_> = std::fs::read_dir(out.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(siblings, vec![std::ffi::OsString::from("tiny")]);
+}
+
+#[test]
+fn int8_bundle_passes_its_gate_uses_integer_ops_and_is_3x_smaller() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_spec();
+    let run = run_dir(tmp.path(), &spec, 11);
+    let fp32 = export(&run, &tmp.path().join("b32"), &opts(Precision::Fp32)).unwrap();
+    let out = tmp.path().join("b8");
+    let int8 = export(&run, &out, &opts(Precision::Int8)).unwrap();
+    let m = check_bundle_against_golden(&run, &out, 0.25);
+    assert_eq!(m.precision, Precision::Int8);
+    for entry in &m.graphs {
+        assert!(
+            !entry.quantisation.is_empty(),
+            "{}: no quantisation parameters",
+            entry.file
+        );
+        let bytes = std::fs::read(out.join(&entry.file)).unwrap();
+        let text = String::from_utf8_lossy(&bytes);
+        assert!(
+            text.contains("MatMulInteger"),
+            "{}: no integer matmul",
+            entry.file
+        );
+    }
+    let frame = std::fs::read(out.join("frame.onnx")).unwrap();
+    assert!(String::from_utf8_lossy(&frame).contains("QLinearConv"));
+    let ratio = fp32.total_bytes() as f64 / int8.total_bytes() as f64;
+    // The tiny spec keeps proportionally more f32 (LayerNorms, biases, position tables); the
+    // demo-sized spec is checked for the full 3x in `int8_demo_sized_bundle_is_3x_smaller`.
+    assert!(ratio >= 2.5, "int8 bundle only {ratio:.2}x smaller");
+    let act = int8
+        .graphs
+        .iter()
+        .find(|g| g.role == GraphRole::Act)
+        .unwrap();
+    assert!(act.parity.gripper_agreement.unwrap() >= 0.9);
+}
+
+#[test]
+fn int8_gate_refuses_above_its_bound_and_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 3);
+    let out = tmp.path().join("b8");
+    let o = ExportOptions {
+        int8_max_abs_error: 1e-6,
+        ..opts(Precision::Int8)
+    };
+    let e = export(&run, &out, &o).unwrap_err();
+    assert!(matches!(e, ExportError::Parity { .. }), "{e}");
+    assert!(e.to_string().contains("int8"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn int8_without_calibration_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 3);
+    let o = ExportOptions {
+        calibration: None,
+        ..opts(Precision::Int8)
+    };
+    let e = export(&run, &tmp.path().join("b"), &o).unwrap_err();
+    assert!(e.to_string().contains("--calibration"), "{e}");
+}
+
+#[test]
+fn baseline_variants_export_without_a_reason_graph() {
+    for variant in [Variant::Bc, Variant::LanguageGoal] {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = ModelSpec {
+            variant,
+            ..tiny_spec()
+        };
+        let run = run_dir(tmp.path(), &spec, 5);
+        let out = tmp.path().join("b");
+        export(&run, &out, &opts(Precision::Fp32)).unwrap();
+        let m = check_bundle_against_golden(&run, &out, 1e-4);
+        assert!(m.graph(GraphRole::Reason).is_none());
+        assert!(m.graph(GraphRole::Act).is_some());
+    }
+}
+
+#[test]
+fn a_golden_that_disagrees_with_the_weights_fails_the_fp32_gate() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_spec();
+    let run = run_dir(tmp.path(), &spec, 9);
+    // Same layout, different weights: the goldens no longer match.
+    write_weights(&run.join(MODEL_FILE), &random_weights(&spec, 10)).unwrap();
+    let out = tmp.path().join("b");
+    let e = export(&run, &out, &opts(Precision::Fp32)).unwrap_err();
+    assert!(
+        matches!(e, ExportError::Parity { graph: "frame", .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("1.0e-4"), "{e}");
+    assert!(!out.exists(), "a refused export must not leave a bundle");
+}
+
+/// Rewrite model.safetensors with `edit` applied to the (name, shape, data) list.
+fn edit_weights(
+    run: &Path,
+    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>),
+) {
+    let bytes = std::fs::read(run.join(MODEL_FILE)).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut t: Vec<_> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    edit(&mut t);
+    write_safetensors(&run.join(MODEL_FILE), &t, None).unwrap();
+}
+
+fn bad(edit: impl FnOnce(&Path)) -> ExportError {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 1);
+    edit(&run);
+    let out = tmp.path().join("b");
+    let e = export(&run, &out, &opts(Precision::Fp32)).unwrap_err();
+    assert!(!out.exists());
+    e
+}
+
+#[test]
+fn missing_tensor_is_named() {
+    let e = bad(|run| edit_weights(run, |t| t.retain(|x| x.0 != "actor.head.bias")));
+    let s = e.to_string();
+    assert!(matches!(e, ExportError::MissingTensor { .. }), "{s}");
+    assert!(
+        s.contains("actor.head.bias") && s.contains(MODEL_FILE),
+        "{s}"
+    );
+}
+
+#[test]
+fn extra_tensor_is_named() {
+    let e = bad(|run| {
+        edit_weights(run, |t| {
+            t.push((
+                "actor.extra.weight".into(),
+                safetensors::Dtype::F32,
+                vec![1],
+                vec![0; 4],
+            ))
+        })
+    });
+    assert!(matches!(e, ExportError::ExtraTensor { .. }), "{e}");
+    assert!(e.to_string().contains("actor.extra.weight"), "{e}");
+}
+
+#[test]
+fn wrong_shape_is_named() {
+    let e = bad(|run| {
+        edit_weights(run, |t| {
+            let x = t.iter_mut().find(|x| x.0 == "scorer.fc2.weight").unwrap();
+            x.2 = vec![1, 16];
+        })
+    });
+    assert!(matches!(e, ExportError::Shape { .. }), "{e}");
+    assert!(
+        e.to_string().contains("scorer.fc2.weight") && e.to_string().contains("[16, 1]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn wrong_dtype_is_named() {
+    let e = bad(|run| {
+        edit_weights(run, |t| {
+            let x = t.iter_mut().find(|x| x.0 == "actor.timestep").unwrap();
+            x.1 = safetensors::Dtype::I32;
+        })
+    });
+    assert!(matches!(e, ExportError::Dtype { .. }), "{e}");
+    assert!(
+        e.to_string().contains("actor.timestep") && e.to_string().contains("I32"),
+        "{e}"
+    );
+}
+
+#[test]
+fn nan_and_inf_weights_are_named() {
+    for v in [f32::NAN, f32::INFINITY] {
+        let e = bad(|run| {
+            edit_weights(run, |t| {
+                let x = t
+                    .iter_mut()
+                    .find(|x| x.0 == "encoder.convs.1.bias")
+                    .unwrap();
+                x.3[4..8].copy_from_slice(&v.to_le_bytes());
+            })
+        });
+        assert!(matches!(e, ExportError::NonFinite { index: 1, .. }), "{e}");
+        assert!(e.to_string().contains("encoder.convs.1.bias"), "{e}");
+    }
+}
+
+#[test]
+fn spec_that_disagrees_with_the_weights_is_refused() {
+    let e = bad(|run| {
+        let spec = ModelSpec {
+            scorer_hidden: 24,
+            ..tiny_spec()
+        };
+        std::fs::write(run.join(SPEC_FILE), serde_json::to_string(&spec).unwrap()).unwrap();
+    });
+    assert!(matches!(e, ExportError::Shape { .. }), "{e}");
+    assert!(
+        e.to_string().contains("scorer.fc1.weight")
+            && e.to_string().contains("spec implies [32, 24]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn unreadable_spec_is_named_with_its_line() {
+    let e = bad(|run| {
+        std::fs::write(
+            run.join(SPEC_FILE),
+            "{\n  \"variant\": \"dynamind\",\n  \"oops\": 1\n}",
+        )
+        .unwrap()
+    });
+    assert!(matches!(e, ExportError::Spec { .. }), "{e}");
+    assert!(
+        e.to_string().contains(SPEC_FILE) && e.to_string().contains("line"),
+        "{e}"
+    );
+}
+
+#[test]
+fn truncated_and_non_safetensors_files_are_named() {
+    let e = bad(|run| {
+        let bytes = std::fs::read(run.join(MODEL_FILE)).unwrap();
+        std::fs::write(run.join(MODEL_FILE), &bytes[..bytes.len() / 2]).unwrap();
+    });
+    assert!(matches!(e, ExportError::Safetensors { .. }), "{e}");
+    assert!(e.to_string().contains(MODEL_FILE), "{e}");
+    let e =
+        bad(|run| std::fs::write(run.join(MODEL_FILE), b"this is not a safetensors file").unwrap());
+    assert!(matches!(e, ExportError::Safetensors { .. }), "{e}");
+    let e = bad(|run| {
+        let bytes = std::fs::read(run.join(GOLDEN_FILE)).unwrap();
+        std::fs::write(run.join(GOLDEN_FILE), &bytes[..100]).unwrap();
+    });
+    assert!(e.to_string().contains(GOLDEN_FILE), "{e}");
+}
+
+#[test]
+fn missing_golden_entries_are_named() {
+    let e = bad(|run| {
+        let bytes = std::fs::read(run.join(GOLDEN_FILE)).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let t: Vec<_> = st
+            .tensors()
+            .into_iter()
+            .filter(|(n, _)| n != "ep1.act.mask")
+            .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+            .collect();
+        write_safetensors(&run.join(GOLDEN_FILE), &t, meta.metadata().clone()).unwrap();
+    });
+    assert!(matches!(e, ExportError::Golden { .. }), "{e}");
+    assert!(e.to_string().contains("ep1.act.mask"), "{e}");
+}
+
+#[test]
+fn unwritable_output_is_named_and_leaves_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 2);
+    // A regular file where the bundle's parent directory should be (root ignores permissions).
+    let blocker = tmp.path().join("not-a-dir");
+    std::fs::write(&blocker, b"x").unwrap();
+    let out = blocker.join("bundle");
+    let e = export(
+        &run,
+        &out,
+        &ExportOptions {
+            latency_runs: 0,
+            ..opts(Precision::Fp32)
+        },
+    )
+    .unwrap_err();
+    assert!(matches!(e, ExportError::Io { .. }), "{e}");
+    assert!(e.to_string().contains("not-a-dir"), "{e}");
+    // A non-bundle directory is not replaced.
+    let other = tmp.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(other.join("keep.txt"), b"mine").unwrap();
+    let e = export(
+        &run,
+        &other,
+        &ExportOptions {
+            latency_runs: 0,
+            ..opts(Precision::Fp32)
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("not a bundle"), "{e}");
+    assert_eq!(std::fs::read(other.join("keep.txt")).unwrap(), b"mine");
+}
+
+#[test]
+fn re_export_replaces_an_older_bundle_in_place() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 4);
+    let out = tmp.path().join("b");
+    let o = ExportOptions {
+        latency_runs: 0,
+        ..opts(Precision::Fp32)
+    };
+    export(&run, &out, &o).unwrap();
+    std::fs::write(out.join("stale.onnx"), b"old").unwrap();
+    export(&run, &out, &o).unwrap();
+    assert!(!out.join("stale.onnx").exists());
+    Manifest::read(&out).unwrap();
+}
+
+#[test]
+fn fixture_golden_frames_are_u8_images_of_the_spec_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_spec();
+    let run = run_dir(tmp.path(), &spec, 6);
+    let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+    assert_eq!(g.episodes, 2);
+    match &g.cases[&GraphRole::Frame][0].inputs[0] {
+        Value::U8(v) => assert_eq!(v.len(), 3 * 32 * 32),
+        Value::F32(_) => panic!("image must be u8"),
+    }
+    // Reason runs at t = 0 and whenever a window of C = 2 frames closes (12 ticks → 1 + 6).
+    assert_eq!(g.cases[&GraphRole::Reason].len(), 2 * 7);
+}
