@@ -1,1 +1,5 @@
-fn main() { eprintln!("dynamind: not built yet"); std::process::exit(2); }
+//! `dynamind`: the DynaMind Edge runtime binary.
+fn main() -> std::process::ExitCode {
+    eprintln!("dynamind: not built yet");
+    std::process::ExitCode::from(2)
+}
