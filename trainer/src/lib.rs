@@ -1,1 +1,30 @@
-//! Placeholder; filled by its issue.
+//! DynaMind training crate: the model of paper §3 written in burn (CPU, `flex` backend), its
+//! losses, the training loop, step-by-step inference (shared by `eval` and the golden file) and
+//! the `dynamind-train` binary.
+//!
+//! # Choices where the paper is ambiguous
+//!
+//! - **`D(H, q)`** (eqs. 4–5) reduces a window sequence to one similarity as the mean of the
+//!   per-window cosines ([`losses::SeqReduce::MeanCosine`]); `cosine_of_mean` is the flag for the
+//!   other reading.
+//! - **Detaching `H`**: §3.1 says later modules take the dynamics "as fixed inputs", appendix C.1
+//!   says the FrameScorer is also trained by the action loss. By default `H` is *not* detached
+//!   before the reasoner (end-to-end, C.1) but is always detached as the reasoner's *target*, so
+//!   the dynamics MSE cannot be lowered by collapsing `H`; `detach_dynamics = true` is §3.1.
+//! - **`V_var`**: the frame of each window whose embedding has the largest variance over its `D`
+//!   values.
+//! - **Hybrid assignment**: at tick `t` with `n_h` closed windows the predicted goal is the
+//!   reasoner's output at token `n_h` (its guess of window `n_h + 1`); the ground-truth alternative
+//!   is that window's actual fused feature `h_{n_h+1}`. The probability of the ground truth decays
+//!   linearly from `hybrid.start_prob` to `hybrid.end_prob` over `hybrid.decay_steps`.
+//! - **Masks**: both transformers are causal and their inputs left-aligned, so the padding masks of
+//!   the graphs only select which output to read; padded slots never reach a valid output.
+#![deny(unsafe_code)]
+
+pub mod data;
+pub mod files;
+pub mod infer;
+pub mod losses;
+pub mod model;
+pub mod rng;
+pub mod train;

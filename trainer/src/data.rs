@@ -1,0 +1,156 @@
+//! Demonstrations in memory and the training batches cut from them.
+//!
+//! A training sample is a *segment*: `T` consecutive frames of one episode starting at a window
+//! boundary (so its windows line up with the ones inference closes), padded past the episode end
+//! by repeating the last frame (padded ticks and windows are masked out of every loss).
+
+use crate::rng::Rng;
+use dynamind_firmware_config::instruction;
+use dynamind_firmware_config::model::ModelSpec;
+
+/// One demonstration held in memory.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// u8 `[T, 3, H, W]`.
+    pub frames: Vec<u8>,
+    /// f32 `[T, A]`: joint targets (rad) then gripper (1.0 / 0.0).
+    pub actions: Vec<f32>,
+    /// Ticks `T`.
+    pub steps: usize,
+    /// The instruction text.
+    pub instruction: String,
+    /// Task family name (for reporting).
+    pub family: String,
+}
+
+/// The instruction embedding `q` (hash-v1) of `text` at width `d`.
+pub fn embed_instruction(text: &str, d: usize) -> Vec<f32> {
+    let mut q = vec![0.0; d];
+    instruction::encode(text, &mut q);
+    q
+}
+
+/// A batch of `B` segments of `T` frames, host side.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Segments `B`.
+    pub b: usize,
+    /// Frames per segment `T` (a multiple of `C`).
+    pub t: usize,
+    /// Pixels as f32 0..=255, `[B·T, 3, H, W]`.
+    pub pixels: Vec<f32>,
+    /// Actions `[B, T, A]`.
+    pub actions: Vec<f32>,
+    /// Instruction embeddings `[B, D]`.
+    pub q: Vec<f32>,
+    /// Valid (not padded) ticks `[B, T]`.
+    pub valid: Vec<bool>,
+    /// Whether segment `b` starts at its episode's first frame.
+    pub at_start: Vec<bool>,
+}
+
+/// Cut a batch of `b` segments of `t` frames from `episodes`.
+pub fn sample_batch(
+    episodes: &[Episode],
+    qs: &[Vec<f32>],
+    spec: &ModelSpec,
+    b: usize,
+    t: usize,
+    start_prob: f32,
+    rng: &mut Rng,
+) -> Batch {
+    let c = usize::from(spec.window);
+    let a = spec.action_dim();
+    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let d = usize::from(spec.embed_dim);
+    let mut batch = Batch {
+        b,
+        t,
+        pixels: Vec::with_capacity(b * t * px),
+        actions: Vec::with_capacity(b * t * a),
+        q: Vec::with_capacity(b * d),
+        valid: Vec::with_capacity(b * t),
+        at_start: Vec::with_capacity(b),
+    };
+    for _ in 0..b {
+        let ei = rng.below(episodes.len());
+        let ep = &episodes[ei];
+        // Later starts mimic inference once the dynamics ring has dropped its oldest windows.
+        let last_window = ep.steps.saturating_sub(1) / c;
+        let start = if rng.uniform() < start_prob || last_window == 0 {
+            0
+        } else {
+            c * rng.below(last_window + 1)
+        };
+        for k in 0..t {
+            let i = (start + k).min(ep.steps - 1);
+            batch.valid.push(start + k < ep.steps);
+            batch.pixels.extend(
+                ep.frames[i * px..(i + 1) * px]
+                    .iter()
+                    .map(|&p| f32::from(p)),
+            );
+            batch
+                .actions
+                .extend_from_slice(&ep.actions[i * a..(i + 1) * a]);
+        }
+        batch.q.extend_from_slice(&qs[ei]);
+        batch.at_start.push(start == 0);
+    }
+    batch
+}
+
+/// A synthetic task family for tests: a bright square moves toward one of two corners named by
+/// the instruction; the action is the square's next position (2 "joints") and a gripper that
+/// closes in the second half of the episode. Learnable from images + instruction alone.
+pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -> Vec<Episode> {
+    let (h, w) = (
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    let a = spec.action_dim();
+    let mut rng = Rng::new(seed);
+    (0..n)
+        .map(|e| {
+            let right = e % 2 == 0;
+            let (x0, y0) = (rng.uniform() * 0.4 + 0.3, rng.uniform() * 0.4 + 0.3);
+            let (gx, gy) = if right { (0.85, 0.15) } else { (0.15, 0.85) };
+            let pos = |k: usize| {
+                let f = k as f32 / steps as f32;
+                (x0 + (gx - x0) * f, y0 + (gy - y0) * f)
+            };
+            let mut frames = vec![0u8; steps * 3 * h * w];
+            let mut actions = vec![0.0; steps * a];
+            for k in 0..steps {
+                let (x, y) = pos(k);
+                let (cx, cy) = ((x * w as f32) as usize, (y * h as f32) as usize);
+                let img = &mut frames[k * 3 * h * w..(k + 1) * 3 * h * w];
+                for yy in cy.saturating_sub(3)..(cy + 3).min(h) {
+                    for xx in cx.saturating_sub(3)..(cx + 3).min(w) {
+                        img[yy * w + xx] = 250;
+                        img[h * w + yy * w + xx] = 200;
+                    }
+                }
+                let (nx, ny) = pos(k + 1);
+                let act = &mut actions[k * a..(k + 1) * a];
+                act[0] = nx;
+                if a > 2 {
+                    act[1] = ny;
+                }
+                act[a - 1] = if 2 * k >= steps { 1.0 } else { 0.0 };
+            }
+            Episode {
+                frames,
+                actions,
+                steps,
+                instruction: if right {
+                    "reach the right zone"
+                } else {
+                    "reach the left zone"
+                }
+                .into(),
+                family: "synthetic".into(),
+            }
+        })
+        .collect()
+}

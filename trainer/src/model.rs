@@ -1,0 +1,550 @@
+//! The DynaMind network (CONTRACTS §2): image encoder, FrameScorer, dynamic reasoner and action
+//! transformer, written from burn `Linear`/`LayerNorm`/`Conv2d` and plain tensor ops so that every
+//! tensor name and every formula is the one the exporter rebuilds in ONNX.
+
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::{relu, sigmoid, softmax};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use dynamind_firmware_config::model::{CONV_KERNEL, CONV_PADDING, ModelSpec, Variant};
+
+/// Value added to attention logits that a token may not see (CONTRACTS §2).
+pub const MASK_NEG: f32 = -1e9;
+/// LayerNorm epsilon (CONTRACTS §2).
+pub const LN_EPS: f64 = 1e-5;
+
+fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    LinearConfig::new(d_in, d_out).init(device)
+}
+
+fn layer_norm(d: usize, device: &Device) -> LayerNorm {
+    LayerNormConfig::new(d).with_epsilon(LN_EPS).init(device)
+}
+
+/// Φ_im: conv stack (kernel 4, padding 1, ReLU) then one linear layer to `D`.
+#[derive(Module, Debug)]
+pub struct Encoder {
+    /// Conv layers, named `encoder.convs.{i}`.
+    pub convs: Vec<Conv2d>,
+    /// Flattened conv output (CHW order) → `D`, no activation.
+    pub fc: Linear,
+}
+
+impl Encoder {
+    fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let mut c_in = 3usize;
+        let mut convs = Vec::new();
+        for (&c, &s) in spec.conv_channels.iter().zip(spec.conv_strides.iter()) {
+            let c = usize::from(c);
+            let s = usize::from(s);
+            convs.push(
+                Conv2dConfig::new([c_in, c], [CONV_KERNEL, CONV_KERNEL])
+                    .with_stride([s, s])
+                    .with_padding(PaddingConfig2d::Explicit(
+                        CONV_PADDING,
+                        CONV_PADDING,
+                        CONV_PADDING,
+                        CONV_PADDING,
+                    ))
+                    .init(device),
+            );
+            c_in = c;
+        }
+        Encoder {
+            convs,
+            fc: linear(spec.conv_flat_dim(), usize::from(spec.embed_dim), device),
+        }
+    }
+
+    /// Raw pixel values `[N, 3, H, W]` (0..=255 as f32) → embeddings `[N, D]`.
+    pub fn forward(&self, pixels: Tensor<4>) -> Tensor<2> {
+        // Normalisation lives inside the model so the frame graph takes the camera's u8 image.
+        let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
+        for conv in &self.convs {
+            x = relu(conv.forward(x));
+        }
+        let [n, c, h, w] = x.dims();
+        self.fc.forward(x.reshape([n, c * h * w]))
+    }
+}
+
+/// The FrameScorer (eq. 1): `w = sigmoid(fc2(relu(fc1(e))))`.
+#[derive(Module, Debug)]
+pub struct Scorer {
+    /// `[D, Hs]`.
+    pub fc1: Linear,
+    /// `[Hs, 1]`.
+    pub fc2: Linear,
+}
+
+impl Scorer {
+    /// Embeddings `[N, D]` → scores `[N, 1]` in `[0, 1]`.
+    pub fn forward(&self, e: Tensor<2>) -> Tensor<2> {
+        sigmoid(self.fc2.forward(relu(self.fc1.forward(e))))
+    }
+}
+
+/// Multi-head attention with separate `q, k, v, o` projections.
+#[derive(Module, Debug)]
+pub struct Attention {
+    /// Query projection.
+    pub q: Linear,
+    /// Key projection.
+    pub k: Linear,
+    /// Value projection.
+    pub v: Linear,
+    /// Output projection.
+    pub o: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    fn new(d: usize, heads: usize, device: &Device) -> Self {
+        Attention {
+            q: linear(d, d, device),
+            k: linear(d, d, device),
+            v: linear(d, d, device),
+            o: linear(d, d, device),
+            heads,
+        }
+    }
+
+    /// `x [B, N, D]` attends to `mem [B, M, D]`; `mask [N, M]` is added to the logits.
+    pub fn forward(&self, x: Tensor<3>, mem: Tensor<3>, mask: Option<Tensor<2>>) -> Tensor<3> {
+        let [b, n, d] = x.dims();
+        let m = mem.dims()[1];
+        let h = self.heads;
+        let dh = d / h;
+        let split = |t: Tensor<3>, len: usize| t.reshape([b, len, h, dh]).swap_dims(1, 2);
+        let q = split(self.q.forward(x), n);
+        let k = split(self.k.forward(mem.clone()), m);
+        let v = split(self.v.forward(mem), m);
+        let mut logits = q.matmul(k.swap_dims(2, 3)).div_scalar((dh as f32).sqrt());
+        if let Some(mask) = mask {
+            logits = logits + mask.unsqueeze::<4>();
+        }
+        let att = softmax(logits, 3).matmul(v);
+        self.o.forward(att.swap_dims(1, 2).reshape([b, n, d]))
+    }
+}
+
+/// Pre-norm block: causal self-attention, cross-attention to the memory token, ReLU feed-forward.
+#[derive(Module, Debug)]
+pub struct Block {
+    /// Norm before self-attention.
+    pub ln1: LayerNorm,
+    /// Norm before cross-attention.
+    pub ln2: LayerNorm,
+    /// Norm before the feed-forward.
+    pub ln3: LayerNorm,
+    /// Causal self-attention.
+    pub self_attn: Attention,
+    /// Cross-attention to the memory.
+    pub cross_attn: Attention,
+    /// `[D, F]`.
+    pub ff1: Linear,
+    /// `[F, D]`.
+    pub ff2: Linear,
+}
+
+impl Block {
+    fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let d = usize::from(spec.embed_dim);
+        let f = usize::from(spec.ff_dim);
+        let h = usize::from(spec.heads);
+        Block {
+            ln1: layer_norm(d, device),
+            ln2: layer_norm(d, device),
+            ln3: layer_norm(d, device),
+            self_attn: Attention::new(d, h, device),
+            cross_attn: Attention::new(d, h, device),
+            ff1: linear(d, f, device),
+            ff2: linear(f, d, device),
+        }
+    }
+
+    /// `x [B, N, D]`, `mem [B, 1, D]`, `causal [N, N]`.
+    pub fn forward(&self, x: Tensor<3>, mem: Tensor<3>, causal: Tensor<2>) -> Tensor<3> {
+        let a = self.ln1.forward(x.clone());
+        let x = x + self.self_attn.forward(a.clone(), a, Some(causal));
+        let x = x.clone() + self.cross_attn.forward(self.ln2.forward(x), mem, None);
+        let f = self
+            .ff2
+            .forward(relu(self.ff1.forward(self.ln3.forward(x.clone()))));
+        x + f
+    }
+}
+
+/// `[n, n]` additive causal mask: 0 on and below the diagonal, [`MASK_NEG`] above.
+pub fn causal_mask(n: usize, device: &Device) -> Tensor<2> {
+    let mut v = vec![0.0f32; n * n];
+    for i in 0..n {
+        for j in i + 1..n {
+            v[i * n + j] = MASK_NEG;
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [n, n]), device)
+}
+
+/// Dynamic reasoning transformer over `[q', h_1..h_n] + pos`.
+#[derive(Module, Debug)]
+pub struct Reasoner {
+    /// `q' = q·W + b`.
+    pub instr_proj: Linear,
+    /// Learned positions `[K+1, D]`.
+    pub pos: Param<Tensor<2>>,
+    /// Transformer blocks (memory token `q'`).
+    pub blocks: Vec<Block>,
+    /// Final norm.
+    pub ln_f: LayerNorm,
+    /// `[D, D]` prediction head.
+    pub head: Linear,
+}
+
+impl Reasoner {
+    fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let d = usize::from(spec.embed_dim);
+        let k = usize::from(spec.max_windows);
+        Reasoner {
+            instr_proj: linear(d, d, device),
+            pos: Initializer::Normal {
+                mean: 0.0,
+                std: 0.02,
+            }
+            .init([k + 1, d], device),
+            blocks: (0..spec.layers).map(|_| Block::new(spec, device)).collect(),
+            ln_f: layer_norm(d, device),
+            head: linear(d, d, device),
+        }
+    }
+
+    /// `q [B, D]`, `h [B, n, D]` with `n ≤ K` → predictions `[B, n+1, D]`; token `j` predicts
+    /// `h_{j+1}`.
+    pub fn forward(&self, q: Tensor<2>, h: Tensor<3>) -> Tensor<3> {
+        let [b, n, d] = h.dims();
+        let device = h.device();
+        let qp = self.instr_proj.forward(q).reshape([b, 1, d]);
+        let pos = self.pos.val().slice_dim(0, 0..n + 1).unsqueeze::<3>();
+        let mut x = Tensor::cat(vec![qp.clone(), h], 1) + pos;
+        let causal = causal_mask(n + 1, &device);
+        for block in &self.blocks {
+            x = block.forward(x, qp.clone(), causal.clone());
+        }
+        self.head.forward(self.ln_f.forward(x))
+    }
+}
+
+/// Dynamic-guided action transformer over `[g', f_0, u_0, …, f_{L-1}, u_{L-1}]`.
+#[derive(Module, Debug)]
+pub struct Actor {
+    /// `g' = g·W + b`.
+    pub goal_proj: Linear,
+    /// `f_i = e_i·W + b + timestep_i`.
+    pub frame_proj: Linear,
+    /// `u_i = a_i·W + b + timestep_i`.
+    pub action_proj: Linear,
+    /// Learned timestep embedding per slot `[L, D]`.
+    pub timestep: Param<Tensor<2>>,
+    /// Input LayerNorm over the whole token sequence.
+    pub ln_in: LayerNorm,
+    /// Transformer blocks (memory token `g'`).
+    pub blocks: Vec<Block>,
+    /// Final norm.
+    pub ln_f: LayerNorm,
+    /// `[D, A]` action head.
+    pub head: Linear,
+}
+
+impl Actor {
+    fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let d = usize::from(spec.embed_dim);
+        let l = usize::from(spec.context);
+        Actor {
+            goal_proj: linear(d, d, device),
+            frame_proj: linear(d, d, device),
+            action_proj: linear(spec.action_dim(), d, device),
+            timestep: Initializer::Normal {
+                mean: 0.0,
+                std: 0.02,
+            }
+            .init([l, d], device),
+            ln_in: layer_norm(d, device),
+            blocks: (0..spec.layers).map(|_| Block::new(spec, device)).collect(),
+            ln_f: layer_norm(d, device),
+            head: linear(d, spec.action_dim(), device),
+        }
+    }
+
+    /// `goal [B, D]`, `frames [B, L, D]`, `actions [B, L, A]` → head output at every frame token
+    /// `[B, L, A]` (slot `i` is the action after frame `i`; causal, so it never sees `actions[i..]`).
+    pub fn forward(&self, goal: Tensor<2>, frames: Tensor<3>, actions: Tensor<3>) -> Tensor<3> {
+        let [b, l, d] = frames.dims();
+        let a_dim = actions.dims()[2];
+        let device = frames.device();
+        let gp = self.goal_proj.forward(goal).reshape([b, 1, d]);
+        let ts = self.timestep.val().slice_dim(0, 0..l).unsqueeze::<3>();
+        let f = self.frame_proj.forward(frames) + ts.clone();
+        let u = self.action_proj.forward(actions) + ts;
+        // Interleave: stack on a new axis 2 → [B, L, 2, D] → [B, 2L, D] = f_0, u_0, f_1, u_1, …
+        let fu = Tensor::stack::<4>(vec![f, u], 2).reshape([b, 2 * l, d]);
+        let mut x = self.ln_in.forward(Tensor::cat(vec![gp.clone(), fu], 1));
+        let causal = causal_mask(2 * l + 1, &device);
+        for block in &self.blocks {
+            x = block.forward(x, gp.clone(), causal.clone());
+        }
+        let y = self.head.forward(self.ln_f.forward(x)); // [B, 2L+1, A]
+        // Frame tokens sit at positions 1, 3, 5, …: drop the goal token and take every other one.
+        y.slice([0..b, 1..2 * l + 1])
+            .reshape([b, l, 2, a_dim])
+            .slice([0..b, 0..l, 0..1, 0..a_dim])
+            .reshape([b, l, a_dim])
+    }
+}
+
+/// The whole DynaMind model. Field names are the tensor-name prefixes of CONTRACTS §2.
+#[derive(Module, Debug)]
+pub struct DynaMind {
+    /// Φ_im.
+    pub encoder: Encoder,
+    /// FrameScorer.
+    pub scorer: Scorer,
+    /// Dynamic reasoner; absent for the `bc` and `language_goal` variants.
+    pub reasoner: Option<Reasoner>,
+    /// Action transformer.
+    pub actor: Actor,
+}
+
+impl DynaMind {
+    /// A freshly initialised model for `spec` (seed the device first for reproducibility).
+    pub fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let d = usize::from(spec.embed_dim);
+        DynaMind {
+            encoder: Encoder::new(spec, device),
+            scorer: Scorer {
+                fc1: linear(d, usize::from(spec.scorer_hidden), device),
+                fc2: linear(usize::from(spec.scorer_hidden), 1, device),
+            },
+            reasoner: match spec.variant {
+                Variant::Dynamind => Some(Reasoner::new(spec, device)),
+                Variant::Bc | Variant::LanguageGoal => None,
+            },
+            actor: Actor::new(spec, device),
+        }
+    }
+}
+
+/// A 1-D index tensor.
+pub fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
+    let v: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+    Tensor::from_data(TensorData::new(v, [idx.len()]), device)
+}
+
+/// Rows `rows[i]` of `x [N, ...]` flattened over the first two axes: picks `x[i, pos[i]]`.
+pub fn pick_per_row(x: Tensor<3>, pos: &[usize]) -> Tensor<2> {
+    let [b, n, d] = x.dims();
+    let idx: Vec<usize> = pos.iter().enumerate().map(|(i, &p)| i * n + p).collect();
+    let device = x.device();
+    x.reshape([b * n, d]).select(0, index_tensor(&idx, &device))
+}
+
+/// The default demo spec (CONTRACTS; `model::tests::spec()` of firmware-config): D = 128, C = 4,
+/// K = 16, L = 8, 64×64, 3 joints, 4 heads, 1 layer, ff 256, scorer hidden 64, convs
+/// [16, 32, 64, 64] stride 2.
+pub fn default_spec() -> ModelSpec {
+    use dynamind_firmware_config::model::{InstructionEncoder, Weighting};
+    ModelSpec {
+        variant: Variant::Dynamind,
+        weighting: Weighting::Learned,
+        embed_dim: 128,
+        window: 4,
+        max_windows: 16,
+        context: 8,
+        image_height: 64,
+        image_width: 64,
+        joints: 3,
+        heads: 4,
+        layers: 1,
+        ff_dim: 256,
+        scorer_hidden: 64,
+        conv_channels: heapless::Vec::from_slice(&[16, 32, 64, 64]).expect("4 ≤ 8"),
+        conv_strides: heapless::Vec::from_slice(&[2, 2, 2, 2]).expect("4 ≤ 8"),
+        instruction_encoder: InstructionEncoder::HashV1,
+    }
+}
+
+/// A tiny spec for tests (D = 16, 32×32 images, C = 2, K = 4, L = 4, 2 joints).
+pub fn tiny_spec() -> ModelSpec {
+    let mut s = default_spec();
+    s.embed_dim = 16;
+    s.window = 2;
+    s.max_windows = 4;
+    s.context = 4;
+    s.image_height = 32;
+    s.image_width = 32;
+    s.joints = 2;
+    s.heads = 2;
+    s.ff_dim = 32;
+    s.scorer_hidden = 8;
+    s.conv_channels = heapless::Vec::from_slice(&[8, 8]).expect("2 ≤ 8");
+    s.conv_strides = heapless::Vec::from_slice(&[2, 2]).expect("2 ≤ 8");
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::losses::{host, tensor};
+
+    #[test]
+    fn causal_mask_by_hand() {
+        let m = host(causal_mask(3, &Device::flex()));
+        assert_eq!(
+            m,
+            vec![0., MASK_NEG, MASK_NEG, 0., 0., MASK_NEG, 0., 0., 0.]
+        );
+    }
+
+    #[test]
+    fn attention_with_one_memory_token_is_its_projected_value() {
+        // With a single memory token softmax is exactly 1, so every query gets o(v(mem)).
+        let dev = Device::flex();
+        dev.seed(3);
+        let att = Attention::new(8, 2, &dev);
+        let mem = tensor((0..8).map(|i| i as f32 * 0.1).collect(), [1, 1, 8], &dev);
+        let x = tensor((0..24).map(|i| (i as f32).sin()).collect(), [1, 3, 8], &dev);
+        let out = host(att.forward(x, mem.clone(), None));
+        let want = host(att.o.forward(att.v.forward(mem)));
+        for r in 0..3 {
+            for (a, b) in out[r * 8..(r + 1) * 8].iter().zip(&want) {
+                assert!((a - b).abs() < 1e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn later_slots_never_change_earlier_outputs() {
+        // The causal masks: the actor's output at frame slot i and the reasoner's at token j must
+        // not depend on anything after them, which is what makes left-aligned padding harmless.
+        let spec = tiny_spec();
+        let dev = Device::flex();
+        dev.seed(5);
+        let m = DynaMind::new(&spec, &dev);
+        let (d, l, a) = (16, 4, 3);
+        let g = tensor(vec![0.3; d], [1, d], &dev);
+        let f1: Vec<f32> = (0..l * d).map(|i| (i as f32 * 0.37).sin()).collect();
+        let u1: Vec<f32> = (0..l * a).map(|i| (i as f32 * 0.11).cos()).collect();
+        let (mut f2, mut u2) = (f1.clone(), u1.clone());
+        for v in &mut f2[2 * d..] {
+            *v += 5.0; // frames in slots 2, 3
+        }
+        for v in &mut u2[a..] {
+            *v -= 3.0; // actions in slots 1.. (action 1 comes after frame 1)
+        }
+        let run = |f: &[f32], u: &[f32]| {
+            host(m.actor.forward(
+                g.clone(),
+                tensor(f.to_vec(), [1, l, d], &dev),
+                tensor(u.to_vec(), [1, l, a], &dev),
+            ))
+        };
+        let (o1, o2) = (run(&f1, &u1), run(&f2, &u2));
+        for i in 0..2 * a {
+            assert!((o1[i] - o2[i]).abs() < 1e-5, "slot {} changed", i / a);
+        }
+        assert!(
+            (2 * a..l * a).any(|i| (o1[i] - o2[i]).abs() > 1e-3),
+            "later slots must react"
+        );
+
+        let r = m.reasoner.as_ref().unwrap();
+        let q = tensor(vec![0.1; d], [1, d], &dev);
+        let h1: Vec<f32> = (0..4 * d).map(|i| (i as f32 * 0.21).cos()).collect();
+        let mut h2 = h1.clone();
+        h2[3 * d..].iter_mut().for_each(|v| *v = 0.0); // pad the last window with zeros
+        let p1 = host(r.forward(q.clone(), tensor(h1, [1, 4, d], &dev)));
+        let p2 = host(r.forward(q, tensor(h2, [1, 4, d], &dev)));
+        assert_eq!(p1.len(), 5 * d);
+        for i in 0..3 * d {
+            assert!((p1[i] - p2[i]).abs() < 1e-5, "token {} changed", i / d);
+        }
+    }
+
+    #[test]
+    fn tensor_names_and_shapes_are_the_contract() {
+        let spec = default_spec();
+        let dev = Device::flex();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        crate::files::save_model(&DynaMind::new(&spec, &dev), &path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut got: Vec<(String, Vec<usize>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, v)| {
+                assert_eq!(v.dtype(), safetensors::Dtype::F32, "{n}");
+                (n, v.shape().to_vec())
+            })
+            .collect();
+        got.sort();
+        let mut want: Vec<(String, Vec<usize>)> = Vec::new();
+        let mut add = |n: &str, s: &[usize]| want.push((n.to_string(), s.to_vec()));
+        for (i, (c_in, c_out)) in [(3, 16), (16, 32), (32, 64), (64, 64)]
+            .into_iter()
+            .enumerate()
+        {
+            add(&format!("encoder.convs.{i}.weight"), &[c_out, c_in, 4, 4]);
+            add(&format!("encoder.convs.{i}.bias"), &[c_out]);
+        }
+        add("encoder.fc.weight", &[1024, 128]);
+        add("encoder.fc.bias", &[128]);
+        add("scorer.fc1.weight", &[128, 64]);
+        add("scorer.fc1.bias", &[64]);
+        add("scorer.fc2.weight", &[64, 1]);
+        add("scorer.fc2.bias", &[1]);
+        let lin = |add: &mut dyn FnMut(&str, &[usize]), n: &str, i: usize, o: usize| {
+            add(&format!("{n}.weight"), &[i, o]);
+            add(&format!("{n}.bias"), &[o]);
+        };
+        let ln = |add: &mut dyn FnMut(&str, &[usize]), n: &str| {
+            add(&format!("{n}.gamma"), &[128]);
+            add(&format!("{n}.beta"), &[128]);
+        };
+        for m in ["reasoner", "actor"] {
+            let b = format!("{m}.blocks.0");
+            for n in ["ln1", "ln2", "ln3"] {
+                ln(&mut add, &format!("{b}.{n}"));
+            }
+            for att in ["self_attn", "cross_attn"] {
+                for p in ["q", "k", "v", "o"] {
+                    lin(&mut add, &format!("{b}.{att}.{p}"), 128, 128);
+                }
+            }
+            lin(&mut add, &format!("{b}.ff1"), 128, 256);
+            lin(&mut add, &format!("{b}.ff2"), 256, 128);
+            ln(&mut add, &format!("{m}.ln_f"));
+        }
+        lin(&mut add, "reasoner.instr_proj", 128, 128);
+        add("reasoner.pos", &[17, 128]);
+        lin(&mut add, "reasoner.head", 128, 128);
+        lin(&mut add, "actor.goal_proj", 128, 128);
+        lin(&mut add, "actor.frame_proj", 128, 128);
+        lin(&mut add, "actor.action_proj", 4, 128);
+        add("actor.timestep", &[8, 128]);
+        ln(&mut add, "actor.ln_in");
+        lin(&mut add, "actor.head", 128, 4);
+        want.sort();
+        assert_eq!(got, want);
+        // And they load back into the same architecture, refusing a different one.
+        load_back(&spec, &path);
+        let mut bc = spec.clone();
+        bc.variant = Variant::Bc;
+        let e = crate::files::load_model(&bc, &path, &dev).unwrap_err();
+        assert!(e.to_string().contains("reasoner"), "{e}");
+    }
+
+    fn load_back(spec: &ModelSpec, path: &std::path::Path) {
+        crate::files::load_model(spec, path, &Device::flex()).unwrap();
+    }
+}

@@ -1,0 +1,579 @@
+//! The training configuration, the loss of one batch, and the optimisation loop with CSV logging
+//! and checkpoints.
+
+use crate::data::{Batch, Episode, embed_instruction, sample_batch};
+use crate::losses::{
+    SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
+    saliency_loss, scalar, tensor,
+};
+use crate::model::{DynaMind, index_tensor, pick_per_row};
+use crate::rng::Rng;
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use dynamind_firmware_config::model::{ModelSpec, Variant, Weighting};
+use serde::{Deserialize, Serialize};
+
+/// Weights of the loss terms (the paper uses 1 for all).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossWeights {
+    /// `L_consistency` (eq. 4).
+    pub consistency: f32,
+    /// `L_saliency` (eq. 5), the paper's λ.
+    pub saliency: f32,
+    /// Dynamics MSE of the reasoner.
+    pub dynamics: f32,
+    /// Action loss (joint MSE + gripper BCE).
+    pub action: f32,
+}
+
+/// The hybrid goal assignment schedule: probability of the ground-truth goal per trained tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Hybrid {
+    /// Probability at step 0.
+    pub start_prob: f32,
+    /// Probability from `decay_steps` on.
+    pub end_prob: f32,
+    /// Steps of the linear decay.
+    pub decay_steps: usize,
+}
+
+impl Hybrid {
+    /// Probability of the ground-truth goal at `step`.
+    pub fn prob(&self, step: usize) -> f32 {
+        if self.decay_steps == 0 || step >= self.decay_steps {
+            return self.end_prob;
+        }
+        let f = step as f32 / self.decay_steps as f32;
+        self.start_prob + (self.end_prob - self.start_prob) * f
+    }
+}
+
+/// Everything that determines a training run (written to `config.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The architecture.
+    pub spec: ModelSpec,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Segments per batch `B`.
+    pub batch: usize,
+    /// Frames per segment `T` (a multiple of `window`, at most `window · max_windows`).
+    pub segment_frames: usize,
+    /// Ticks per segment whose action is trained (0 = every tick).
+    pub actor_ticks: usize,
+    /// Probability a segment starts at its episode's first frame (else a random window boundary).
+    pub start_prob: f32,
+    /// Peak learning rate (AdamW).
+    pub lr: f64,
+    /// Linear warm-up steps.
+    pub warmup_steps: usize,
+    /// AdamW decoupled weight decay.
+    pub weight_decay: f32,
+    /// Gradient norm clip.
+    pub grad_clip: f32,
+    /// Seed for initialisation and sampling.
+    pub seed: u64,
+    /// Loss weights.
+    pub loss_weights: LossWeights,
+    /// How `D(H, q)` reduces a sequence.
+    pub seq_reduce: SeqReduce,
+    /// Detach `H` before the reasoner (paper §3.1) instead of training end to end (appendix C.1).
+    pub detach_dynamics: bool,
+    /// Hybrid goal assignment schedule.
+    pub hybrid: Hybrid,
+    /// Steps between checkpoints (0 = only at the end).
+    pub checkpoint_every: usize,
+}
+
+impl TrainConfig {
+    /// The defaults for `spec` and a step budget.
+    pub fn new(spec: ModelSpec, steps: usize, seed: u64) -> Self {
+        let segment = usize::from(spec.window) * usize::from(spec.max_windows).min(8);
+        TrainConfig {
+            spec,
+            steps,
+            batch: 8,
+            segment_frames: segment,
+            actor_ticks: 16,
+            start_prob: 0.5,
+            lr: 1e-3,
+            warmup_steps: 50.min(steps / 10),
+            weight_decay: 1e-4,
+            grad_clip: 1.0,
+            seed,
+            loss_weights: LossWeights {
+                consistency: 1.0,
+                saliency: 1.0,
+                dynamics: 1.0,
+                action: 1.0,
+            },
+            seq_reduce: SeqReduce::MeanCosine,
+            detach_dynamics: false,
+            hybrid: Hybrid {
+                start_prob: 1.0,
+                end_prob: 0.0,
+                decay_steps: steps / 2,
+            },
+            checkpoint_every: 200,
+        }
+    }
+
+    /// Check the run can be executed; names the field that is wrong.
+    pub fn validate(&self) -> Result<(), String> {
+        self.spec.validate().map_err(|e| e.to_string())?;
+        let c = usize::from(self.spec.window);
+        let k = usize::from(self.spec.max_windows);
+        if self.segment_frames == 0
+            || !self.segment_frames.is_multiple_of(c)
+            || self.segment_frames > c * k
+        {
+            return Err(format!(
+                "segment_frames = {}: must be a positive multiple of window ({c}) and at most window × max_windows ({})",
+                self.segment_frames,
+                c * k
+            ));
+        }
+        if self.batch == 0 || self.steps == 0 {
+            return Err("batch and steps must be positive".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(format!("lr = {}: must be positive and finite", self.lr));
+        }
+        for (name, p) in [
+            ("start_prob", self.start_prob),
+            ("hybrid.start_prob", self.hybrid.start_prob),
+            ("hybrid.end_prob", self.hybrid.end_prob),
+        ] {
+            if !(0.0..=1.0).contains(&p) {
+                return Err(format!("{name} = {p}: must be in [0, 1]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Learning rate at `step`: linear warm-up, then cosine decay to a tenth.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = (self.steps - self.warmup_steps).max(1) as f64;
+        let f = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * f).cos()))
+    }
+}
+
+/// The loss terms of one batch (the total is the differentiable one).
+pub struct Losses {
+    /// Weighted sum.
+    pub total: Tensor<1>,
+    /// `L_consistency`.
+    pub consistency: f32,
+    /// `L_saliency`.
+    pub saliency: f32,
+    /// Dynamics MSE.
+    pub dynamics: f32,
+    /// Joint-target MSE.
+    pub action_mse: f32,
+    /// Gripper BCE.
+    pub action_bce: f32,
+}
+
+/// The loss of one batch. `step` sets the hybrid probability; `rng` draws the hybrid choices, the
+/// actor ticks and the random weightings.
+pub fn batch_losses(
+    model: &DynaMind,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    step: usize,
+    rng: &mut Rng,
+    device: &Device,
+) -> Losses {
+    let s = &cfg.spec;
+    let (d, c, l, a) = (
+        usize::from(s.embed_dim),
+        usize::from(s.window),
+        usize::from(s.context),
+        s.action_dim(),
+    );
+    let (b, t) = (batch.b, batch.t);
+    let nw = t / c;
+    let (hh, ww) = (usize::from(s.image_height), usize::from(s.image_width));
+
+    // Frames → embeddings and scores (eq. 1).
+    let pixels = tensor(batch.pixels.clone(), [b * t, 3, hh, ww], device);
+    let e = model.encoder.forward(pixels); // [B·T, D]
+    let w = match s.weighting {
+        Weighting::Learned => model.scorer.forward(e.clone()),
+        Weighting::Equal => Tensor::ones([b * t, 1], device),
+        Weighting::Random => tensor(
+            (0..b * t).map(|_| rng.uniform()).collect(),
+            [b * t, 1],
+            device,
+        ),
+        Weighting::RandomFrame => {
+            let mut v = vec![0.0; b * t];
+            for win in 0..b * nw {
+                v[win * c + rng.below(c)] = 1.0;
+            }
+            tensor(v, [b * t, 1], device)
+        }
+    };
+    // Window fusion (eq. 2).
+    let h = fuse(e.clone().reshape([b, nw, c, d]), w.reshape([b, nw, c, 1])); // [B, W, D]
+    let win_valid: Vec<f32> = (0..b * nw)
+        .map(|i| f32::from(u8::from(batch.valid[(i / nw) * t + (i % nw) * c + c - 1])))
+        .collect();
+    let win_mask = tensor(win_valid.clone(), [b, nw], device);
+    let q = tensor(batch.q.clone(), [b, d], device);
+    let zero = || Tensor::<1>::zeros([1], device);
+
+    let (mut l_cons, mut l_sal, mut l_dyn) = (zero(), zero(), zero());
+    let mut preds = None;
+    if s.variant == Variant::Dynamind {
+        // Eqs. 4–5 on the fused sequence and the per-window highest-variance frames.
+        l_cons = consistency_loss(h.clone(), q.clone(), win_mask.clone(), cfg.seq_reduce);
+        let e_host = host(e.clone().detach());
+        let best = highest_variance_index(&e_host, b * nw, c, d);
+        let idx: Vec<usize> = best.iter().enumerate().map(|(wi, &k)| wi * c + k).collect();
+        let v = e
+            .clone()
+            .select(0, index_tensor(&idx, device))
+            .reshape([b, nw, d]);
+        l_sal = saliency_loss(h.clone(), v, q.clone(), win_mask.clone(), cfg.seq_reduce);
+
+        // Dynamic reasoning: token j predicts window j+1 (targets always detached).
+        let reasoner = model
+            .reasoner
+            .as_ref()
+            .expect("dynamind variant has a reasoner");
+        let h_in = if cfg.detach_dynamics {
+            h.clone().detach()
+        } else {
+            h.clone()
+        };
+        let p = reasoner.forward(q.clone(), h_in); // [B, W+1, D]
+        // Token 0 (the instruction alone) predicts the first window only at an episode start.
+        let dyn_mask: Vec<f32> = (0..b * nw)
+            .map(|i| {
+                if i % nw == 0 && !batch.at_start[i / nw] {
+                    0.0
+                } else {
+                    win_valid[i]
+                }
+            })
+            .collect();
+        l_dyn = masked_mse(
+            p.clone().slice([0..b, 0..nw]),
+            h.clone().detach(),
+            tensor(dyn_mask, [b, nw], device),
+        );
+        preds = Some(p);
+    }
+
+    // Actor ticks: every valid tick whose history in the segment is what inference would see.
+    let mut ticks = Vec::new();
+    for bi in 0..b {
+        let mut el: Vec<usize> = (0..t)
+            .filter(|&tau| batch.valid[bi * t + tau] && (batch.at_start[bi] || tau + 1 >= l))
+            .collect();
+        if cfg.actor_ticks > 0 && el.len() > cfg.actor_ticks {
+            for i in 0..cfg.actor_ticks {
+                let j = i + rng.below(el.len() - i);
+                el.swap(i, j);
+            }
+            el.truncate(cfg.actor_ticks);
+        }
+        ticks.extend(el.into_iter().map(|tau| (bi, tau)));
+    }
+    let m = ticks.len();
+    let mut frame_idx = Vec::with_capacity(m * l);
+    let mut act_in = vec![0.0; m * l * a];
+    let mut target = Vec::with_capacity(m * a);
+    let mut newest = Vec::with_capacity(m);
+    let mut goal_idx = Vec::with_capacity(m);
+    let p_gt = cfg.hybrid.prob(step);
+    for (r, &(bi, tau)) in ticks.iter().enumerate() {
+        let nf = (tau + 1).min(l);
+        let st = tau + 1 - nf;
+        for slot in 0..l {
+            // Slots past the newest frame are never seen (causal); any frame will do.
+            frame_idx.push(bi * t + (st + slot).min(tau));
+            if slot + 1 < nf {
+                let src = (bi * t + st + slot) * a;
+                act_in[(r * l + slot) * a..(r * l + slot + 1) * a]
+                    .copy_from_slice(&batch.actions[src..src + a]);
+            }
+        }
+        target.extend_from_slice(&batch.actions[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
+        newest.push(nf - 1);
+        // Hybrid assignment: rows 0..B(W+1) are predictions, then B·W ground-truth windows.
+        let nh = (tau + 1) / c;
+        let gt_ok = nh < nw && win_valid[bi * nw + nh] > 0.0;
+        goal_idx.push(if gt_ok && rng.uniform() < p_gt {
+            b * (nw + 1) + bi * nw + nh
+        } else {
+            bi * (nw + 1) + nh
+        });
+    }
+    let (l_mse, l_bce) = if m == 0 {
+        (zero(), zero())
+    } else {
+        let goal = match (s.variant, preds) {
+            (Variant::Dynamind, Some(p)) => Tensor::cat(
+                vec![
+                    p.reshape([b * (nw + 1), d]),
+                    h.clone().detach().reshape([b * nw, d]),
+                ],
+                0,
+            )
+            .select(0, index_tensor(&goal_idx, device)),
+            (Variant::LanguageGoal, _) => {
+                let rows: Vec<usize> = ticks.iter().map(|&(bi, _)| bi).collect();
+                q.clone().select(0, index_tensor(&rows, device))
+            }
+            _ => Tensor::zeros([m, d], device),
+        };
+        let frames = e
+            .select(0, index_tensor(&frame_idx, device))
+            .reshape([m, l, d]);
+        let out = model
+            .actor
+            .forward(goal, frames, tensor(act_in, [m, l, a], device));
+        let pred = pick_per_row(out, &newest);
+        action_losses(
+            pred,
+            tensor(target, [m, a], device),
+            Tensor::ones([m], device),
+        )
+    };
+
+    let lw = &cfg.loss_weights;
+    let total = l_cons.clone().mul_scalar(lw.consistency)
+        + l_sal.clone().mul_scalar(lw.saliency)
+        + l_dyn.clone().mul_scalar(lw.dynamics)
+        + (l_mse.clone() + l_bce.clone()).mul_scalar(lw.action);
+    Losses {
+        total,
+        consistency: scalar(&l_cons),
+        saliency: scalar(&l_sal),
+        dynamics: scalar(&l_dyn),
+        action_mse: scalar(&l_mse),
+        action_bce: scalar(&l_bce),
+    }
+}
+
+/// One row of the loss log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LogRow {
+    /// Step index (0-based).
+    pub step: usize,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Hybrid ground-truth probability used.
+    pub p_gt: f32,
+    /// Weighted total.
+    pub total: f32,
+    /// `L_consistency`.
+    pub consistency: f32,
+    /// `L_saliency`.
+    pub saliency: f32,
+    /// Dynamics MSE.
+    pub dynamics: f32,
+    /// Joint MSE.
+    pub action_mse: f32,
+    /// Gripper BCE.
+    pub action_bce: f32,
+    /// Training throughput of this step (frames/s).
+    pub frames_per_s: f32,
+}
+
+/// CSV header of the loss log.
+pub const CSV_HEADER: &str =
+    "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s";
+
+impl LogRow {
+    /// The CSV line (no newline).
+    pub fn csv(&self) -> String {
+        format!(
+            "{},{:.6e},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.1}",
+            self.step,
+            self.lr,
+            self.p_gt,
+            self.total,
+            self.consistency,
+            self.saliency,
+            self.dynamics,
+            self.action_mse,
+            self.action_bce,
+            self.frames_per_s
+        )
+    }
+
+    /// Parse a CSV line written by [`LogRow::csv`].
+    pub fn parse(line: &str) -> Option<LogRow> {
+        let f: Vec<&str> = line.trim().split(',').collect();
+        if f.len() != 10 {
+            return None;
+        }
+        Some(LogRow {
+            step: f[0].parse().ok()?,
+            lr: f[1].parse().ok()?,
+            p_gt: f[2].parse().ok()?,
+            total: f[3].parse().ok()?,
+            consistency: f[4].parse().ok()?,
+            saliency: f[5].parse().ok()?,
+            dynamics: f[6].parse().ok()?,
+            action_mse: f[7].parse().ok()?,
+            action_bce: f[8].parse().ok()?,
+            frames_per_s: f[9].parse().ok()?,
+        })
+    }
+}
+
+/// A model, its optimiser and the sampling state: everything a checkpoint holds.
+pub struct Trainer {
+    /// The model (on the autodiff device); `None` only inside [`Trainer::step`].
+    model: Option<DynaMind>,
+    /// AdamW state.
+    pub optim: ModuleOptimizer,
+    /// Sampling RNG.
+    pub rng: Rng,
+    /// Next step to run.
+    pub step: usize,
+    /// The configuration.
+    pub cfg: TrainConfig,
+    /// Instruction embeddings, one per episode.
+    pub qs: Vec<Vec<f32>>,
+    /// The autodiff device.
+    pub device: Device,
+}
+
+impl Trainer {
+    /// A fresh run: model initialised from `cfg.seed`.
+    pub fn new(cfg: TrainConfig, episodes: &[Episode]) -> Self {
+        let device = Device::flex().autodiff();
+        device.seed(cfg.seed);
+        let model = DynaMind::new(&cfg.spec, &device);
+        let optim = AdamWConfig::new()
+            .with_weight_decay(cfg.weight_decay)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+            .init();
+        let d = usize::from(cfg.spec.embed_dim);
+        let qs = episodes
+            .iter()
+            .map(|e| embed_instruction(&e.instruction, d))
+            .collect();
+        Trainer {
+            model: Some(model),
+            optim,
+            rng: Rng::new(cfg.seed.wrapping_add(1)),
+            step: 0,
+            cfg,
+            qs,
+            device,
+        }
+    }
+
+    /// The model being trained.
+    pub fn model(&self) -> &DynaMind {
+        self.model.as_ref().expect("model present between steps")
+    }
+
+    /// Replace the model (resuming from a checkpoint).
+    pub fn set_model(&mut self, model: DynaMind) {
+        self.model = Some(model);
+    }
+
+    /// Run one optimisation step; returns its log row.
+    pub fn step(&mut self, episodes: &[Episode]) -> LogRow {
+        let t0 = std::time::Instant::now();
+        let cfg = &self.cfg;
+        let batch = sample_batch(
+            episodes,
+            &self.qs,
+            &cfg.spec,
+            cfg.batch,
+            cfg.segment_frames,
+            cfg.start_prob,
+            &mut self.rng,
+        );
+        let model = self.model.take().expect("model present between steps");
+        let losses = batch_losses(&model, &batch, cfg, self.step, &mut self.rng, &self.device);
+        let total = scalar(&losses.total);
+        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        let lr = cfg.lr_at(self.step);
+        self.model = Some(self.optim.step(lr, model, grads));
+        let row = LogRow {
+            step: self.step,
+            lr,
+            p_gt: cfg.hybrid.prob(self.step),
+            total,
+            consistency: losses.consistency,
+            saliency: losses.saliency,
+            dynamics: losses.dynamics,
+            action_mse: losses.action_mse,
+            action_bce: losses.action_bce,
+            frames_per_s: (batch.b * batch.t) as f32 / t0.elapsed().as_secs_f32().max(1e-6),
+        };
+        self.step += 1;
+        row
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::synthetic_episodes;
+    use crate::model::tiny_spec;
+
+    fn mean(v: &[f32]) -> f32 {
+        v.iter().sum::<f32>() / v.len() as f32
+    }
+
+    #[test]
+    fn hybrid_schedule_and_lr() {
+        let mut cfg = TrainConfig::new(tiny_spec(), 100, 0);
+        cfg.hybrid = Hybrid {
+            start_prob: 1.0,
+            end_prob: 0.2,
+            decay_steps: 40,
+        };
+        assert_eq!(cfg.hybrid.prob(0), 1.0);
+        assert!((cfg.hybrid.prob(20) - 0.6).abs() < 1e-6);
+        assert_eq!(cfg.hybrid.prob(40), 0.2);
+        assert!(cfg.lr_at(99) < cfg.lr_at(50) && cfg.lr_at(50) <= cfg.lr);
+        cfg.segment_frames = 7;
+        assert!(cfg.validate().unwrap_err().contains("segment_frames"));
+    }
+
+    #[test]
+    fn tiny_model_loss_falls() {
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 8, 16, 1);
+        let mut cfg = TrainConfig::new(spec, 60, 7);
+        cfg.batch = 4;
+        cfg.segment_frames = 8;
+        cfg.lr = 3e-3;
+        cfg.validate().unwrap();
+        let mut tr = Trainer::new(cfg, &eps);
+        let rows: Vec<LogRow> = (0..60).map(|_| tr.step(&eps)).collect();
+        let act: Vec<f32> = rows.iter().map(|r| r.action_mse + r.action_bce).collect();
+        let (first, last) = (mean(&act[..10]), mean(&act[50..]));
+        assert!(last < 0.5 * first, "action loss {first} → {last}");
+        let dynl: Vec<f32> = rows.iter().map(|r| r.dynamics).collect();
+        assert!(dynl.iter().all(|v| v.is_finite()));
+        assert!(
+            rows.iter().all(|r| r.consistency.abs() <= 1.0 + 1e-5),
+            "a negated cosine"
+        );
+        let cons: Vec<f32> = rows.iter().map(|r| r.consistency).collect();
+        assert!(
+            mean(&cons[50..]) < mean(&cons[..10]),
+            "consistency loss must fall too"
+        );
+    }
+}
