@@ -1,0 +1,341 @@
+//! The scripted expert: inverse kinematics plus a phase machine per subtask, with per-episode
+//! variation (speed, aim, drop spot, pauses) so demonstrations are not all alike.
+//!
+//! It reads the true world state (privileged information) and outputs exactly what a policy
+//! outputs: absolute joint targets (rad) + gripper (1.0 close, 0.0 open). Its joint targets never
+//! change by more than 95 % of `max_step_rad` per tick, so the runtime's safety filter would pass
+//! them unchanged and a policy trained on them can be executed as is.
+//!
+//! Phases: reach → move to the block. Pick-and-place → open, go to the block, close until it is
+//! held, carry to a spot in the destination, open. Push → open, go to a stand-off point behind the
+//! block (opposite the goal), close, push along the block→goal line while re-centring; if the
+//! block slips sideways, open and re-approach.
+
+use crate::rng::Rng;
+use crate::tasks::{SubtaskKind, Task};
+use crate::world::{BLOCK_RADIUS_M, PUSH_STANDOFF_M, TIP_RADIUS_M, World, unit};
+
+/// How the expert moves this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Move {
+    /// Stay.
+    Hold,
+    /// Free move in joint space (nothing touches anything).
+    Transit,
+    /// Straight Cartesian steps of this length (m) while in contact.
+    Line(f32),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    Start,
+    GoTo,
+    Close,
+    Carry,
+    Release,
+    Approach,
+    ClosePush,
+    Push,
+}
+
+/// The scripted demonstrator for one episode.
+#[derive(Debug, Clone)]
+pub struct Expert {
+    task: Task,
+    rng: Rng,
+    joint_speed: f32,
+    push_speed_m: f32,
+    aim: [f32; 2],
+    drop: [f32; 2],
+    pause: u32,
+    subtask: usize,
+    phase: Phase,
+    last: Vec<f32>,
+    scratch: Vec<f32>,
+}
+
+const ARRIVED_M: f32 = 0.012;
+
+fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+impl Expert {
+    /// An expert for `task`; `seed` draws its per-episode style.
+    pub fn new(task: &Task, seed: u64) -> Expert {
+        let mut rng = Rng::new(seed);
+        Expert {
+            task: task.clone(),
+            joint_speed: rng.range_f32(0.6, 0.95),
+            push_speed_m: rng.range_f32(0.014, 0.022),
+            aim: [0.0; 2],
+            drop: [0.0; 2],
+            pause: 0,
+            rng,
+            subtask: usize::MAX,
+            phase: Phase::Start,
+            last: Vec::new(),
+            scratch: Vec::new(),
+        }
+    }
+
+    /// The action for the world's current state: joint targets (rad) then gripper (1.0 close).
+    pub fn act(&mut self, world: &World) -> Vec<f32> {
+        let mut out = vec![0.0; world.joint_count() + 1];
+        self.act_into(world, &mut out);
+        out
+    }
+
+    /// [`Expert::act`] into a caller buffer of `joints + 1` values.
+    pub fn act_into(&mut self, world: &World, out: &mut [f32]) {
+        let n = world.joint_count();
+        if self.last.len() != n {
+            self.last = world.joint_positions().to_vec();
+            self.scratch = vec![0.0; n];
+        }
+        let k = world.subtasks_done();
+        if k >= self.task.subtasks.len() {
+            out[..n].copy_from_slice(&self.last);
+            out[n] = 0.0;
+            return;
+        }
+        if k != self.subtask {
+            self.subtask = k;
+            self.phase = Phase::Start;
+            self.aim = [
+                self.rng.range_f32(-0.008, 0.008),
+                self.rng.range_f32(-0.008, 0.008),
+            ];
+        }
+        let (goal, close, mv) = self.plan(world, k);
+        let limits = world.joint_limits();
+        let max_step = world.joint_max_step_rad();
+        match mv {
+            Move::Hold => {}
+            Move::Line(speed) => {
+                // Contact moves: small straight Cartesian steps, IK close to the current posture.
+                let ee = world.end_effector();
+                let d = [goal[0] - ee[0], goal[1] - ee[1]];
+                let l = (d[0] * d[0] + d[1] * d[1]).sqrt();
+                let s = if l > speed { speed / l } else { 1.0 };
+                let wp = [ee[0] + d[0] * s, ee[1] + d[1] * s];
+                let current = self.last.clone();
+                if world.geometry().ik(wp, &current, limits, &mut self.scratch) {
+                    for (i, q) in self.scratch.iter().enumerate() {
+                        let m = 0.95 * max_step[i];
+                        self.last[i] += (q - self.last[i]).clamp(-m, m);
+                    }
+                }
+            }
+            Move::Transit => {
+                // Free moves: a comfortable goal posture, reached along a straight joint-space line
+                // (Cartesian lines can fold the elbow into its limit near the base).
+                let current = self.last.clone();
+                if world
+                    .geometry()
+                    .ik_weighted(goal, &current, limits, 0.05, &mut self.scratch)
+                {
+                    let mut scale = 1.0f32;
+                    for (i, q) in self.scratch.iter().enumerate() {
+                        let m = self.joint_speed * max_step[i];
+                        scale = scale.max((q - self.last[i]).abs() / m);
+                    }
+                    for (i, q) in self.scratch.iter().enumerate() {
+                        self.last[i] += (q - self.last[i]) / scale;
+                    }
+                }
+            }
+        }
+        out[..n].copy_from_slice(&self.last);
+        out[n] = if close { 1.0 } else { 0.0 };
+    }
+
+    /// Goal point, gripper command and speed for this tick; advances the phase machine.
+    fn plan(&mut self, world: &World, k: usize) -> ([f32; 2], bool, Move) {
+        let sub = self.task.subtasks[k];
+        let Some(bi) = world.target_block(k) else {
+            return (world.end_effector(), false, Move::Hold);
+        };
+        let block = world.blocks()[bi].pos;
+        let ee = world.end_effector();
+        let open_enough = world.gripper_opening_mm() >= world.grip_width_mm() + 5.0;
+        let closed = world.gripper_opening_mm() <= world.gripper_range_mm().0 + 0.5;
+        let aimed = [block[0] + self.aim[0], block[1] + self.aim[1]];
+        let hold = (ee, false, Move::Hold);
+        if self.pause > 0 {
+            self.pause -= 1;
+            let close = matches!(self.phase, Phase::Carry | Phase::Push | Phase::ClosePush);
+            return (ee, close, Move::Hold);
+        }
+        match sub.kind {
+            SubtaskKind::Reach => {
+                if world.carried().is_some() || !open_enough {
+                    return hold;
+                }
+                (aimed, false, Move::Transit)
+            }
+            SubtaskKind::PickPlaceBin | SubtaskKind::PickPlaceZone(_) => {
+                let region = match sub.kind.zone() {
+                    Some(z) => world.zone(z),
+                    None => world.bin(),
+                };
+                loop {
+                    match self.phase {
+                        Phase::Start => {
+                            let j = 0.03;
+                            self.drop = [
+                                region.center[0] + self.rng.range_f32(-j, j),
+                                region.center[1] + self.rng.range_f32(-j, j),
+                            ];
+                            self.phase = if world.carried() == Some(bi) {
+                                Phase::Carry
+                            } else {
+                                Phase::GoTo
+                            };
+                        }
+                        Phase::GoTo => {
+                            if world.carried().is_some() || !open_enough {
+                                return hold;
+                            }
+                            if dist(ee, aimed) < ARRIVED_M * 0.5
+                                && world.joint_velocities().iter().all(|v| v.abs() < 0.5)
+                            {
+                                self.phase = Phase::Close;
+                                continue;
+                            }
+                            return (aimed, false, Move::Transit);
+                        }
+                        Phase::Close => {
+                            if world.carried() == Some(bi) {
+                                self.phase = Phase::Carry;
+                                self.pause = self.rng.below(3) as u32;
+                                continue;
+                            }
+                            if closed || world.carried().is_some() {
+                                self.phase = Phase::GoTo;
+                                return hold;
+                            }
+                            return (ee, true, Move::Hold);
+                        }
+                        Phase::Carry => {
+                            if world.carried() != Some(bi) {
+                                self.phase = Phase::GoTo;
+                                continue;
+                            }
+                            if dist(ee, self.drop) < ARRIVED_M {
+                                self.phase = Phase::Release;
+                                continue;
+                            }
+                            return (self.drop, true, Move::Transit);
+                        }
+                        _ => {
+                            // Release: open in place; if the block did not end up inside, pick again.
+                            if world.carried().is_none() && open_enough {
+                                self.phase = Phase::GoTo;
+                                self.pause = self.rng.below(2) as u32;
+                            }
+                            return hold;
+                        }
+                    }
+                }
+            }
+            SubtaskKind::Push(z) => {
+                let goal = world.zone(z).center;
+                let d = unit([goal[0] - block[0], goal[1] - block[1]]);
+                let nrm = [-d[1], d[0]];
+                let pre = [
+                    block[0] - d[0] * PUSH_STANDOFF_M,
+                    block[1] - d[1] * PUSH_STANDOFF_M,
+                ];
+                let contact_r = BLOCK_RADIUS_M + TIP_RADIUS_M;
+                let contact = [block[0] - d[0] * contact_r, block[1] - d[1] * contact_r];
+                loop {
+                    match self.phase {
+                        Phase::Start
+                        | Phase::GoTo
+                        | Phase::Close
+                        | Phase::Carry
+                        | Phase::Release => {
+                            self.phase = Phase::Approach;
+                        }
+                        Phase::Approach => {
+                            if world.carried().is_some() || !open_enough {
+                                return hold;
+                            }
+                            if dist(ee, pre) < ARRIVED_M {
+                                self.phase = Phase::ClosePush;
+                                continue;
+                            }
+                            return (pre, false, Move::Transit);
+                        }
+                        Phase::ClosePush => {
+                            if world.carried().is_some() {
+                                self.phase = Phase::Approach;
+                                return hold;
+                            }
+                            if closed {
+                                self.phase = Phase::Push;
+                                continue;
+                            }
+                            return (pre, true, Move::Hold);
+                        }
+                        Phase::Push => {
+                            let e = [ee[0] - contact[0], ee[1] - contact[1]];
+                            let along = e[0] * d[0] + e[1] * d[1];
+                            let lat = e[0] * nrm[0] + e[1] * nrm[1];
+                            if lat.abs() > 0.025 || along < -0.08 || world.carried().is_some() {
+                                self.phase = Phase::Approach;
+                                return hold;
+                            }
+                            let target = [contact[0] + d[0] * 0.03, contact[1] + d[1] * 0.03];
+                            return (target, true, Move::Line(self.push_speed_m));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tasks::TaskFamily;
+
+    /// Run the expert on `episodes` seeded episodes of `family`; returns the success count.
+    fn successes(family: TaskFamily, episodes: u64) -> (usize, usize) {
+        let cfg = crate::default_config();
+        let mut ok = 0;
+        let mut longest = 0;
+        for e in 0..episodes {
+            let seed = crate::rng::derive_seed(1000, e);
+            let task = Task::sample(family, &mut Rng::new(seed));
+            let mut w = World::new(&cfg, &task, seed);
+            let mut x = Expert::new(&task, seed ^ 1);
+            let max = crate::env::max_steps(&task);
+            let mut t = 0;
+            while t < max && !w.success() {
+                let a = x.act(&w);
+                w.set_joint_targets(&a[..3]);
+                w.set_gripper_closed(a[3] > 0.5);
+                w.step(0.05);
+                t += 1;
+            }
+            longest = longest.max(t);
+            ok += usize::from(w.success());
+        }
+        (ok, longest)
+    }
+
+    #[test]
+    fn expert_solves_every_family_at_least_98_percent() {
+        for fam in TaskFamily::ALL {
+            let n = 50;
+            let (ok, longest) = successes(fam, n);
+            assert!(
+                ok * 100 >= 98 * n as usize,
+                "{fam}: {ok}/{n} (longest {longest} ticks)"
+            );
+        }
+    }
+}
