@@ -227,7 +227,8 @@ impl Graph {
         fill: impl FnOnce(&mut [f32]) -> R,
     ) -> Result<R, EngineError> {
         let graph = role_name(self.role);
-        let t = Arc::get_mut(&mut self.inputs[i]).ok_or(EngineError::Tract {
+        // `ok_or_else`: the message is only built (allocated) on the error path.
+        let t = Arc::get_mut(&mut self.inputs[i]).ok_or_else(|| EngineError::Tract {
             graph,
             message: "tract kept a reference to an input tensor after the run".into(),
         })?;
@@ -241,7 +242,8 @@ impl Graph {
 
     fn input_u8(&mut self, i: usize) -> Result<&mut [u8], EngineError> {
         let graph = role_name(self.role);
-        let t = Arc::get_mut(&mut self.inputs[i]).ok_or(EngineError::Tract {
+        // `ok_or_else`: the message is only built (allocated) on the error path.
+        let t = Arc::get_mut(&mut self.inputs[i]).ok_or_else(|| EngineError::Tract {
             graph,
             message: "tract kept a reference to an input tensor after the run".into(),
         })?;

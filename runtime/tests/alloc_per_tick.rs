@@ -1,0 +1,168 @@
+//! Zero heap allocations of the runtime's own per steady-state tick, proven with a counting
+//! global allocator. Allocations inside tract's graph runs (marked by
+//! `dynamind_runtime::alloc_probe`) are counted separately and printed, not hidden:
+//! `cargo test -p dynamind-runtime --test alloc_per_tick -- --nocapture`.
+
+mod common;
+
+use dynamind_exporter::fixture::tiny_spec;
+use dynamind_firmware_config::model::Precision;
+use dynamind_firmware_config::protocol::{JointFeedbackRepr, MAX_PAYLOAD, Message};
+use dynamind_runtime::alloc_probe;
+use dynamind_runtime::can::virtual_bus::VirtualBus;
+use dynamind_runtime::can::{Bus, Frame};
+use dynamind_runtime::control::{ControlLoop, Mode, SimClock};
+use dynamind_runtime::engine::Engine;
+use dynamind_runtime::frames::FrameRing;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+
+static OWN: AtomicU64 = AtomicU64::new(0);
+static TRACT: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    static ON: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note() {
+    if ON.try_with(Cell::get).unwrap_or(false) {
+        if alloc_probe::in_tract() {
+            TRACT.fetch_add(1, Ordering::Relaxed);
+        } else {
+            OWN.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+// SAFETY: forwards to the system allocator unchanged; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Counts (own, tract) allocations made by `f` on this thread.
+fn count<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
+    let (o0, t0) = (OWN.load(Ordering::Relaxed), TRACT.load(Ordering::Relaxed));
+    ON.with(|c| c.set(true));
+    let r = f();
+    ON.with(|c| c.set(false));
+    (
+        r,
+        OWN.load(Ordering::Relaxed) - o0,
+        TRACT.load(Ordering::Relaxed) - t0,
+    )
+}
+
+#[test]
+fn steady_state_ticks_make_no_allocations_of_their_own() {
+    let fx = common::bundle(&tiny_spec(), 3, Precision::Fp32);
+    let episodes = common::golden(&fx.run);
+    let images: Vec<Vec<u8>> = episodes.iter().flat_map(|e| e.images.clone()).collect();
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    engine.reset(&episodes[0].instruction).unwrap();
+
+    // Warm up past the point where every ring is full (L frames, K windows).
+    let warm = usize::from(fx.spec.context)
+        .max(usize::from(fx.spec.max_windows) * usize::from(fx.spec.window))
+        + 2;
+    for i in 0..warm {
+        engine.step(&images[i % images.len()]).unwrap();
+    }
+    let ticks = 200u64;
+    let ((), own, tract) = count(|| {
+        for i in 0..ticks as usize {
+            engine.step(&images[i % images.len()]).unwrap();
+        }
+    });
+    println!(
+        "Engine::step, {ticks} steady-state ticks (frame + reason every {} ticks + act): own allocations {own}, tract allocations {tract} ({:.1}/tick)",
+        fx.spec.window,
+        tract as f64 / ticks as f64
+    );
+    assert_eq!(own, 0, "the engine allocated {own} times in {ticks} ticks");
+    // The probe must be live: tract does allocate its outputs, so a zero here means the split is broken.
+    assert!(tract > 0, "tract allocations were not attributed to tract");
+
+    // The whole control tick: bus in, frame ring, engine, safety filter, frames out, heartbeat.
+    let cfg = dynamind_sim::default_config();
+    let bus = VirtualBus::new();
+    let mut arm = bus.endpoint();
+    let mut ring = FrameRing::new(engine.image_len());
+    let (mut writer, mut reader) = ring.split();
+    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), engine);
+    let mut clock = SimClock::new();
+    let period = u64::from(cfg.control.period_us());
+    let feedback = |arm: &mut dynamind_runtime::can::virtual_bus::Endpoint| {
+        for (i, _) in cfg.arm.joints.iter().enumerate() {
+            let msg = Message::JointFeedback {
+                joint: i as u8,
+                repr: JointFeedbackRepr {
+                    position_lsb: 0,
+                    velocity_mrad_s: 0,
+                    sequence: 0,
+                    status: 1,
+                },
+            };
+            let mut buf = [0u8; MAX_PAYLOAD];
+            let (id, len) = msg.encode(&cfg, &mut buf).unwrap();
+            arm.send(&Frame::from_raw(id, false, &buf[..len]).unwrap())
+                .unwrap();
+        }
+        while arm.recv().unwrap().is_some() {}
+    };
+    let mut run_tick = |k: u64, lp: &mut ControlLoop<'_, _, Engine>| {
+        writer
+            .write::<()>(k * period, |b| {
+                b.copy_from_slice(&images[k as usize % images.len()]);
+                Ok(())
+            })
+            .unwrap();
+        let r = lp.tick(k * period, &mut clock, &mut reader);
+        clock.advance(period);
+        r
+    };
+    for k in 0..warm as u64 {
+        feedback(&mut arm);
+        run_tick(k, &mut lp);
+    }
+    let mut own_total = 0;
+    let mut tract_total = 0;
+    for k in warm as u64..warm as u64 + ticks {
+        feedback(&mut arm);
+        let (r, own, tract) = count(|| run_tick(k, &mut lp));
+        assert_eq!(r.mode, Mode::Running);
+        own_total += own;
+        tract_total += tract;
+    }
+    println!(
+        "ControlLoop::tick, {ticks} ticks: own allocations {own_total}, tract allocations {tract_total}"
+    );
+    assert_eq!(
+        own_total, 0,
+        "the control tick allocated {own_total} times in {ticks} ticks"
+    );
+    assert!(
+        lp.stats().frames_sent > ticks * 4,
+        "commands were sent: {:?}",
+        lp.stats()
+    );
+}

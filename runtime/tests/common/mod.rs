@@ -1,0 +1,75 @@
+//! Shared helpers for the runtime's integration tests: bundles exported from random-weight runs
+//! (the exporter's fixture) and golden-file reading.
+#![allow(dead_code)]
+
+use dynamind_exporter::{ExportOptions, export, fixture};
+use dynamind_firmware_config::model::{ModelSpec, Precision};
+use safetensors::SafeTensors;
+use std::path::{Path, PathBuf};
+
+/// A run dir + exported bundle in a temp dir.
+pub struct Fixture {
+    pub _dir: tempfile::TempDir,
+    pub run: PathBuf,
+    pub bundle: PathBuf,
+    pub spec: ModelSpec,
+}
+
+/// Exports a random-weight run of `spec` at `precision`.
+pub fn bundle(spec: &ModelSpec, seed: u64, precision: Precision) -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let bundle = dir.path().join("bundle");
+    fixture::random_run(&run, spec, seed).unwrap();
+    let mut opts = ExportOptions {
+        precision,
+        latency_runs: 0,
+        ..ExportOptions::default()
+    };
+    if precision == Precision::Int8 {
+        opts.calibration = Some(dynamind_exporter::CalibrationSource::GoldenFrames);
+    }
+    export(&run, &bundle, &opts).unwrap();
+    Fixture {
+        _dir: dir,
+        run,
+        bundle,
+        spec: spec.clone(),
+    }
+}
+
+/// One golden episode: images `[T][3·H·W]`, instruction, expected actions `[T][A]`.
+pub struct Episode {
+    pub instruction: String,
+    pub images: Vec<Vec<u8>>,
+    pub actions: Vec<Vec<f32>>,
+}
+
+/// Reads every episode of `run/golden.safetensors`.
+pub fn golden(run: &Path) -> Vec<Episode> {
+    let bytes = std::fs::read(run.join("golden.safetensors")).unwrap();
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone().unwrap_or_default();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let episodes: usize = meta["episodes"].parse().unwrap();
+    (0..episodes)
+        .map(|e| {
+            let img = st.tensor(&format!("ep{e}.frame.image")).unwrap();
+            let t = img.shape()[0];
+            let per = img.data().len() / t;
+            let images = img.data().chunks(per).map(<[u8]>::to_vec).collect();
+            let act = st.tensor(&format!("ep{e}.act.action")).unwrap();
+            let a = act.shape()[1];
+            let vals: Vec<f32> = act
+                .data()
+                .chunks(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            Episode {
+                instruction: meta[&format!("ep{e}.instruction")].clone(),
+                images,
+                actions: vals.chunks(a).map(<[f32]>::to_vec).collect(),
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,129 @@
+//! Parity: `Engine::step` on the golden episodes reproduces the trainer-side reference actions
+//! (fp32 within 1e-4; int8 within the exporter's gate), and a tampered bundle is refused.
+
+mod common;
+
+use dynamind_exporter::fixture::tiny_spec;
+use dynamind_firmware_config::model::{Precision, Variant};
+use dynamind_runtime::engine::{Engine, EngineError, GoalSource};
+
+fn max_error(engine: &mut Engine, episodes: &[common::Episode]) -> f32 {
+    let mut worst = 0.0f32;
+    for ep in episodes {
+        engine.reset(&ep.instruction).unwrap();
+        for (t, (img, want)) in ep.images.iter().zip(&ep.actions).enumerate() {
+            let got = engine.step(img).unwrap();
+            for (g, w) in got.iter().zip(want) {
+                let err = (g - w).abs();
+                assert!(err.is_finite(), "tick {t}: {got:?} vs {want:?}");
+                worst = worst.max(err);
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn fp32_bundle_matches_golden_actions_within_1e_4() {
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let episodes = common::golden(&fx.run);
+    assert!(
+        episodes
+            .iter()
+            .all(|e| e.images.len() > usize::from(fx.spec.window) * 2),
+        "golden must close windows"
+    );
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    let err = max_error(&mut engine, &episodes);
+    assert!(err <= 1e-4, "max abs action error {err}");
+    // Window timing: the reasoner runs at t = 0 and at each window close, the goal is held between.
+    let ep = &episodes[0];
+    let c = usize::from(fx.spec.window);
+    engine.reset(&ep.instruction).unwrap();
+    for (t, img) in ep.images.iter().enumerate() {
+        engine.step(img).unwrap();
+        let info = *engine.info();
+        let closes = (t + 1) % c == 0;
+        assert_eq!(info.window_closed, closes, "tick {t}");
+        let want = if t == 0 || closes {
+            GoalSource::Reasoned
+        } else {
+            GoalSource::Held
+        };
+        assert_eq!(info.goal_source, Some(want), "tick {t}");
+        assert_eq!(
+            info.windows,
+            ((t + 1) / c).min(usize::from(fx.spec.max_windows)),
+            "tick {t}"
+        );
+        assert!(
+            (0.0..=1.0).contains(&info.score),
+            "tick {t}: score {}",
+            info.score
+        );
+    }
+}
+
+#[test]
+fn reset_between_episodes_gives_identical_actions() {
+    let fx = common::bundle(&tiny_spec(), 8, Precision::Fp32);
+    let ep = &common::golden(&fx.run)[0];
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    let run = |engine: &mut Engine| {
+        engine.reset(&ep.instruction).unwrap();
+        ep.images
+            .iter()
+            .map(|i| engine.step(i).unwrap().to_vec())
+            .collect::<Vec<_>>()
+    };
+    let first = run(&mut engine);
+    assert_eq!(first, run(&mut engine), "state leaked across reset");
+}
+
+#[test]
+fn bc_and_language_goal_variants_match_too() {
+    for variant in [Variant::Bc, Variant::LanguageGoal] {
+        let mut spec = tiny_spec();
+        spec.variant = variant;
+        let fx = common::bundle(&spec, 9, Precision::Fp32);
+        let mut engine = Engine::load(&fx.bundle).unwrap();
+        let err = max_error(&mut engine, &common::golden(&fx.run));
+        assert!(err <= 1e-4, "{variant:?}: max abs action error {err}");
+    }
+}
+
+#[test]
+fn int8_bundle_is_within_the_exporter_gate() {
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Int8);
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    assert_eq!(engine.precision(), Precision::Int8);
+    let err = max_error(&mut engine, &common::golden(&fx.run));
+    let gate = dynamind_exporter::ExportOptions::default().int8_max_abs_error;
+    assert!(err <= gate, "int8 max abs action error {err} > gate {gate}");
+}
+
+#[test]
+fn tampered_graph_file_is_refused_naming_the_file() {
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let path = fx.bundle.join("act.onnx");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0xFF;
+    std::fs::write(&path, bytes).unwrap();
+    let e = Engine::load(&fx.bundle).err().expect("must refuse");
+    let msg = e.to_string();
+    assert!(matches!(e, EngineError::Bundle { .. }), "{msg}");
+    assert!(msg.contains("act.onnx") && msg.contains("SHA-256"), "{msg}");
+}
+
+#[test]
+fn missing_bundle_and_wrong_image_size_are_clear_errors() {
+    let e = Engine::load(std::path::Path::new("/nonexistent/bundle"))
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("manifest.json"), "{e}");
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    let e = engine.step(&[0u8; 10]).unwrap_err();
+    assert!(e.to_string().contains("10 bytes"), "{e}");
+}
