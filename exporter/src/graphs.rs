@@ -67,6 +67,28 @@ impl<'a> G<'a> {
                 let y = self.b.op("MatMul", &[x, &w], vec![]);
                 self.b.op("Add", &[&y, &bias], vec![])
             }
+            LinearForm::WeightOnly => {
+                let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
+                let wname = format!("{name}.weight_quantized");
+                self.q.push(QuantParam {
+                    tensor: wname.clone(),
+                    scale: scales.clone(),
+                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
+                    axis: Some(1),
+                });
+                let w = self.b.weight_u8(&wname, &[din, dout], wq);
+                let s = self.b.const_f32("w_scale", &[dout], &scales);
+                let z = self
+                    .b
+                    .const_u8("w_zp", &[dout], &vec![quant::WEIGHT_ZERO_POINT; dout]);
+                let wf = self.b.op(
+                    "DequantizeLinear",
+                    &[&w, &s, &z],
+                    vec![("axis", Attr::Int(1))],
+                );
+                let y = self.b.op("MatMul", &[x, &wf], vec![]);
+                self.b.op("Add", &[&y, &bias], vec![])
+            }
             LinearForm::DynamicInt8 => {
                 // Activations: DynamicQuantizeLinear (u8, per-tensor, per run). Weights: u8 with a
                 // common zero point 128 and per-column scales, so MatMulInteger sees u8×u8 with
@@ -199,11 +221,10 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let (inputs, outputs) = spec.expected_io(GraphRole::Frame);
     let image = g.b.input(&inputs[0]);
     let mut c_in = 3usize;
-    let pads = Attr::Ints(vec![CONV_PADDING as i64; 4]);
     let kernel = || Attr::Ints(vec![CONV_KERNEL as i64; 2]);
     let flat = spec.conv_flat_dim() as i64;
     let x_flat: String;
-    // `fc_input` carries the u8 conv output's scale when the conv stack ends quantised.
+    // `fc_input_scale` carries the u8 conv output's scale when the conv stack ends quantised.
     let mut fc_input_scale: Option<f32> = None;
     match forms.conv {
         ConvForm::Float => {
@@ -239,7 +260,6 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 x = g.b.op("Relu", &[&y], vec![]);
                 c_in = co;
             }
-            let _ = pads;
             x_flat = g.b.reshape(&x, &[1, flat]);
         }
         ConvForm::QLinear => {
@@ -309,7 +329,6 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 x_zp = 0;
                 c_in = co;
             }
-            let _ = (pads, x_zp);
             let xr = g.b.reshape(&x, &[1, flat]);
             if forms.encoder_fc == LinearForm::DynamicInt8 {
                 x_flat = xr;
@@ -433,14 +452,12 @@ pub fn act(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
     }
     // One-hot of the newest valid slot, [m_0..m_{L-1}] − [m_1..m_{L-1}, 0], scattered onto the
     // frame tokens (position 2i+1) by a constant [L, 2L+1] matrix.
-    let zero = g.b.const_f32("zero", &[1, 1], &[0.0]);
     let mut shift = vec![0f32; l * l];
     for i in 1..l {
         shift[i * l + (i - 1)] = 1.0;
     }
     let sh = g.b.const_f32("shift", &[l, l], &shift);
     let next = g.b.op("MatMul", &[&mask, &sh], vec![]);
-    let _ = zero;
     let sel = g.b.op("Sub", &[&mask, &next], vec![]);
     let mut scatter = vec![0f32; l * (2 * l + 1)];
     for i in 0..l {

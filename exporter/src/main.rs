@@ -29,7 +29,8 @@ struct Args {
     /// fp32 or int8.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: PrecisionArg,
-    /// Demonstration data set whose frames calibrate the int8 activation scales.
+    /// Demonstration data set whose frames calibrate the int8 activation scales (`golden` = the
+    /// golden file's frames, for measurements without a data set).
     #[arg(long)]
     calibration: Option<PathBuf>,
     /// Refuse an int8 bundle whose max abs error on any output exceeds this.
@@ -62,7 +63,13 @@ fn run() -> anyhow::Result<ExitCode> {
             PrecisionArg::Fp32 => Precision::Fp32,
             PrecisionArg::Int8 => Precision::Int8,
         },
-        calibration: args.calibration.clone().map(CalibrationSource::Dataset),
+        calibration: args.calibration.clone().map(|p| {
+            if p.as_os_str() == "golden" {
+                CalibrationSource::GoldenFrames
+            } else {
+                CalibrationSource::Dataset(p)
+            }
+        }),
         int8_max_abs_error: args.int8_max_abs_error,
         int8_min_gripper_agreement: args.int8_min_gripper_agreement,
         latency_runs: args.latency_runs,

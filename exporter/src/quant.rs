@@ -14,6 +14,9 @@ pub enum LinearForm {
     Float,
     /// DynamicQuantizeLinear on the activation + MatMulInteger with u8 per-column weights.
     DynamicInt8,
+    /// u8 weights + DequantizeLinear + f32 MatMul: int8 storage only (tract folds the
+    /// dequantisation at load, so it computes in f32). Measured for comparison, not int8 compute.
+    WeightOnly,
 }
 
 /// How the conv stack is computed.
@@ -63,11 +66,19 @@ impl Forms {
         projections: LinearForm::DynamicInt8,
     };
 
+    /// The int8 bundle's forms, chosen by measurement (crate docs): every conv and linear layer
+    /// in int8 compute except the FrameScorer, whose two tiny layers cost more in quantisation ops
+    /// than they save (+~100 µs per frame for 1% of the weights).
+    pub const INT8: Forms = Forms {
+        scorer: LinearForm::Float,
+        ..Forms::ALL_INT8
+    };
+
     /// The forms a precision uses.
     pub fn for_precision(p: Precision) -> Forms {
         match p {
             Precision::Fp32 => Forms::FP32,
-            Precision::Int8 => Forms::ALL_INT8,
+            Precision::Int8 => Forms::INT8,
         }
     }
 }

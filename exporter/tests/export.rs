@@ -137,6 +137,21 @@ fn int8_bundle_passes_its_gate_uses_integer_ops_and_is_3x_smaller() {
 }
 
 #[test]
+fn int8_demo_sized_bundle_is_3x_smaller() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = dynamind_exporter::fixture::demo_spec();
+    let run = run_dir(tmp.path(), &spec, 21);
+    let o = |p| ExportOptions {
+        latency_runs: 0,
+        ..opts(p)
+    };
+    let fp32 = export(&run, &tmp.path().join("b32"), &o(Precision::Fp32)).unwrap();
+    let int8 = export(&run, &tmp.path().join("b8"), &o(Precision::Int8)).unwrap();
+    let ratio = fp32.total_bytes() as f64 / int8.total_bytes() as f64;
+    assert!(ratio >= 3.0, "int8 bundle only {ratio:.2}x smaller");
+}
+
+#[test]
 fn int8_gate_refuses_above_its_bound_and_writes_nothing() {
     let tmp = tempfile::tempdir().unwrap();
     let run = run_dir(tmp.path(), &tiny_spec(), 3);
