@@ -16,9 +16,18 @@ ip link add dev vcan1 type vcan && ip link set vcan1 mtu 16 && ip link set vcan1
 export TC=/usr/sbin/tc
 export VCAN_IFACE=vcan0 VCAN_CLASSIC_IFACE=vcan1 RUST_BACKTRACE=1
 echo "VCAN-GUEST kernel=$(uname -r) arch=$(uname -m) links: $(ip -o link show | awk -F': ' '{printf "%s ", $2}')"
+mkdir -p /out
 cd /tmp
 sh /guest.sh
 rc=$?
+# Files the guest script left in /out go back to the host over the serial line (no shared disk):
+# base64 between markers, decoded by the harness into WORK/out/ (CI keeps them as artifacts).
+for f in /out/*; do
+  [ -f "$f" ] || continue
+  echo "VCAN-FILE-BEGIN $(basename "$f") $(sha256sum "$f" | cut -d' ' -f1)"
+  base64 "$f"
+  echo "VCAN-FILE-END"
+done
 if [ $rc -eq 0 ]; then v=PASS; else v=FAIL; fi
 echo "VCAN-RESULT $v rc=$rc uptime_s=$(cut -d' ' -f1 /proc/uptime)"
 poweroff -f

@@ -10,8 +10,11 @@
 #     --data DIR              copy a directory to the guest's /data; repeatable
 #     --guest SCRIPT          shell script run in the guest after setup (default: ci/vcan/guest-tests.sh,
 #                             which runs every /tests/* binary); it must print "VCAN-RESULT PASS ..."
+#     --modules "M1 M2"       extra kernel modules to load, with their dependencies (e.g. vivid)
 #     --timeout SECONDS       whole boot+run limit (default 900)
 #     --work DIR              cache of downloaded/extracted packages (default target/vcan-qemu/ARCH)
+#
+# Files the guest script writes to /out come back to WORK/out/ (checksummed over the serial line).
 #
 # Everything the guest needs (qemu-system-*, kernel + modules, busybox, can-utils, iproute2's tc
 # and the guest libc) is downloaded with `apt-get download` and unpacked with `dpkg-deb -x` into the
@@ -26,6 +29,7 @@ BINS=()
 DATAS=()
 GUEST=$ROOT/ci/vcan/guest-tests.sh
 TIMEOUT=900
+MODULES=
 W=
 while [ $# -gt 0 ]; do
   case $1 in
@@ -35,6 +39,7 @@ while [ $# -gt 0 ]; do
     --data) DATAS+=("$2"); shift 2 ;;
     --guest) GUEST=$2; shift 2 ;;
     --timeout) TIMEOUT=$2; shift 2 ;;
+    --modules) MODULES=$2; shift 2 ;;
     --work) W=$2; shift 2 ;;
     -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
     *) echo "vcan: unknown option '$1' (see --help)" >&2; exit 2 ;;
@@ -148,7 +153,7 @@ moddeps() {  # module file paths, dependencies first, from each .ko's depends= f
   for d in $(strings -a "$p" | sed -n 's/^depends=//p' | tr , ' '); do moddeps "$d"; done; echo "$p"
 }
 : > "$I/modules.list"
-for p in $( (moddeps can-raw; moddeps vcan; moddeps sch_tbf) | awk '!s[$0]++'); do
+for p in $( (moddeps can-raw; moddeps vcan; moddeps sch_tbf; for m in $MODULES; do moddeps "$m"; done) | awk '!s[$0]++'); do
   case $p in *.xz) xz -dc "$p" > "$I/lib/modules/$(basename "${p%.xz}")"; p=${p%.xz} ;;
              *) cp "$p" "$I/lib/modules/" ;; esac
   basename "$p" >> "$I/modules.list"
@@ -169,12 +174,29 @@ B0=$(date +%s.%N)
 set +e
 timeout "$TIMEOUT" "$QEMU" "${QARGS[@]}" "${QL[@]}" -accel tcg -smp 1 -m 1024 -nic none -nographic \
   -no-reboot -kernel "groot/boot/vmlinuz-$KVER" -initrd initrd.gz \
-  -append "console=$CON quiet panic=-1" </dev/null | tee serial.log
+  -append "console=$CON quiet panic=-1" </dev/null | tee serial.log |
+  awk '/^VCAN-FILE-BEGIN/ { print; skip = 1; next } /^VCAN-FILE-END/ { skip = 0 } !skip'
 qrc=${PIPESTATUS[0]}
 set -e
 say "qemu exited rc=$qrc after $(since "$B0") s (boot + run); serial log: $W/serial.log"
 
-# ---- 6. verdict, from the guest's own words ----
+# ---- 6. files from the guest's /out ----
+rm -rf out; mkdir -p out
+awk -v dir=out '
+  { sub(/\r$/, "") }
+  /^VCAN-FILE-BEGIN / { name = $2; sum = $3; file = dir "/" name ".b64"; printf "" > file; inside = 1; next }
+  /^VCAN-FILE-END/ { close(file); print name, sum > (dir "/SHA256SUMS.expected"); inside = 0; next }
+  inside { print >> file }
+' serial.log
+if [ -f out/SHA256SUMS.expected ]; then
+  while read -r name sum; do
+    base64 -d "out/$name.b64" > "out/$name" && rm "out/$name.b64"
+    [ "$(sha256sum "out/$name" | cut -d' ' -f1)" = "$sum" ] || die "FAIL: guest file $name corrupted on the serial line"
+  done < out/SHA256SUMS.expected
+  say "guest files: $(cd out && ls | grep -v SHA256SUMS | tr '\n' ' ')(in $W/out)"
+fi
+
+# ---- 7. verdict, from the guest's own words ----
 R=$(grep -a 'VCAN-RESULT' serial.log | tr -d '\r' | tail -1 || true)
 [ -n "$R" ] || die "FAIL: the guest printed no VCAN-RESULT line (qemu rc=$qrc, timeout ${TIMEOUT}s?)"
 case $R in
