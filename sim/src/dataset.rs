@@ -1,1 +1,719 @@
-//! TODO
+//! Demonstration data sets on disk (docs/CONTRACTS.md §1): a writer, a recorder that runs the
+//! expert, and a streaming reader.
+//!
+//! A data set is a directory with `index.json` and one `ep_NNNNN.safetensors` per episode:
+//!
+//! | tensor | dtype | shape | meaning |
+//! |---|---|---|---|
+//! | `frames` | u8 | `[T, 3, H, W]` | RGB, channel-first, what the camera saw *before* action `t` |
+//! | `actions` | f32 | `[T, A]` | joint targets (rad, absolute) then gripper (1.0 close, 0.0 open) |
+//! | `joint_positions` | f32 | `[T, J]` | measured joint positions when frame `t` was taken (rad) |
+//! | `gripper_opening_mm` | f32 | `[T]` | measured gripper opening when frame `t` was taken |
+//! | `subtask_done` | u8 | `[T, S]` | 1 once subtask `s` is complete, as of the end of step `t` |
+//!
+//! The safetensors `__metadata__` repeats the index entry's fields as strings. Files are written
+//! by this module (keys sorted, no hash maps) so the same seed gives byte-identical files; they
+//! are standard safetensors, readable from Python with `safetensors.numpy.load_file` alone.
+//!
+//! [`Dataset::load`] reads one episode file at a time, so a trainer streams the set.
+
+use crate::camera::Camera;
+use crate::expert::Expert;
+use crate::rng::{Rng, derive_seed};
+use crate::tasks::{HELD_OUT_FROM, PHRASINGS, Task, TaskFamily, is_held_out};
+use crate::world::World;
+use dynamind_firmware_config::DeviceConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The `format` number in `index.json`.
+pub const FORMAT: u32 = 1;
+
+/// Something wrong with a data set on disk.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DatasetError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// `index.json` is not a valid index.
+    #[error("{path}: {message}")]
+    Index {
+        /// The index file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// An episode file is not what the index says.
+    #[error("{path}: {message}")]
+    Episode {
+        /// The episode file.
+        path: PathBuf,
+        /// What is wrong (names the tensor).
+        message: String,
+    },
+    /// An episode index past the end.
+    #[error("episode {index} does not exist; the data set has {count}")]
+    NoSuchEpisode {
+        /// Requested.
+        index: usize,
+        /// Available.
+        count: usize,
+    },
+}
+
+/// One entry of `index.json` (also the episode file's metadata).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeInfo {
+    /// File name inside the data set directory.
+    pub file: String,
+    /// Task id (see [`Task::id`]).
+    pub task: String,
+    /// Task family name.
+    pub family: String,
+    /// Instruction text.
+    pub instruction: String,
+    /// Phrasing index of the instruction.
+    pub phrasing: usize,
+    /// Whether the phrasing is in the held-out split.
+    pub held_out: bool,
+    /// Number of steps `T`.
+    pub steps: usize,
+    /// Whether the episode ended in success.
+    pub success: bool,
+    /// Number of subtasks `S` of the task.
+    pub subtasks: usize,
+    /// Subtasks completed by the end.
+    pub subtasks_done: usize,
+    /// The episode seed (task, layout and expert style derive from it).
+    pub seed: u64,
+}
+
+/// `index.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Index {
+    /// Format version ([`FORMAT`]).
+    pub format: u32,
+    /// Image height `H`.
+    pub image_height: usize,
+    /// Image width `W`.
+    pub image_width: usize,
+    /// Joints `J`.
+    pub joints: usize,
+    /// Action length `A = J + 1`.
+    pub action_dim: usize,
+    /// The episodes, in file order.
+    pub episodes: Vec<EpisodeInfo>,
+}
+
+/// One episode in memory, flat row-major arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Its index entry.
+    pub info: EpisodeInfo,
+    /// Image height.
+    pub height: usize,
+    /// Image width.
+    pub width: usize,
+    /// Joint count `J`.
+    pub joints: usize,
+    /// u8 `[T, 3, H, W]`.
+    pub frames: Vec<u8>,
+    /// f32 `[T, J + 1]`.
+    pub actions: Vec<f32>,
+    /// f32 `[T, J]`.
+    pub joint_positions: Vec<f32>,
+    /// f32 `[T]`.
+    pub gripper_opening_mm: Vec<f32>,
+    /// u8 `[T, S]`.
+    pub subtask_done: Vec<u8>,
+}
+
+impl Episode {
+    /// Number of steps `T`.
+    pub fn steps(&self) -> usize {
+        self.info.steps
+    }
+    /// Bytes of one frame.
+    pub fn frame_len(&self) -> usize {
+        3 * self.height * self.width
+    }
+    /// Frame `t` (u8 `[3, H, W]`).
+    pub fn frame(&self, t: usize) -> &[u8] {
+        let n = self.frame_len();
+        &self.frames[t * n..(t + 1) * n]
+    }
+    /// Action `t` (`J + 1` values).
+    pub fn action(&self, t: usize) -> &[f32] {
+        let a = self.joints + 1;
+        &self.actions[t * a..(t + 1) * a]
+    }
+    /// Measured joint positions at step `t`.
+    pub fn joint_position(&self, t: usize) -> &[f32] {
+        &self.joint_positions[t * self.joints..(t + 1) * self.joints]
+    }
+    /// Subtask flags at step `t`.
+    pub fn subtask_flags(&self, t: usize) -> &[u8] {
+        let s = self.info.subtasks;
+        &self.subtask_done[t * s..(t + 1) * s]
+    }
+}
+
+/// Which phrasings a recording draws instructions from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Split {
+    /// Training phrasings (`0..HELD_OUT_FROM`).
+    Train,
+    /// Held-out phrasings (`HELD_OUT_FROM..PHRASINGS`).
+    HeldOut,
+}
+
+/// Run the expert on one episode and record it (frames before each action).
+pub fn record_episode(
+    cfg: &DeviceConfig,
+    task: &Task,
+    phrasing: usize,
+    seed: u64,
+    camera: Camera,
+) -> Episode {
+    let mut world = World::new(cfg, task, derive_seed(seed, 2));
+    let mut expert = Expert::new(task, derive_seed(seed, 3));
+    let (j, s) = (world.joint_count(), task.subtasks.len());
+    let max = crate::env::max_steps(task);
+    let dt_s = 1.0 / cfg.control.rate_hz.max(1) as f32;
+    let mut ep = Episode {
+        info: EpisodeInfo {
+            file: String::new(),
+            task: task.id(),
+            family: task.family.name().to_string(),
+            instruction: task.instruction(phrasing),
+            phrasing,
+            held_out: is_held_out(phrasing),
+            steps: 0,
+            success: false,
+            subtasks: s,
+            subtasks_done: 0,
+            seed,
+        },
+        height: camera.height,
+        width: camera.width,
+        joints: j,
+        frames: Vec::with_capacity(camera.frame_len() * 80),
+        actions: Vec::new(),
+        joint_positions: Vec::new(),
+        gripper_opening_mm: Vec::new(),
+        subtask_done: Vec::new(),
+    };
+    let mut frame = vec![0u8; camera.frame_len()];
+    let mut action = vec![0.0f32; j + 1];
+    while ep.info.steps < max && !world.success() {
+        camera.render(&world, &mut frame);
+        ep.frames.extend_from_slice(&frame);
+        ep.joint_positions
+            .extend_from_slice(world.joint_positions());
+        ep.gripper_opening_mm.push(world.gripper_opening_mm());
+        expert.act_into(&world, &mut action);
+        ep.actions.extend_from_slice(&action);
+        world.set_joint_targets(&action[..j]);
+        world.set_gripper_closed(action[j] > 0.5);
+        world.step(dt_s);
+        ep.subtask_done
+            .extend(world.subtask_flags().iter().map(|&d| u8::from(d)));
+        ep.info.steps += 1;
+    }
+    ep.info.success = world.success();
+    ep.info.subtasks_done = world.subtasks_done();
+    ep
+}
+
+/// The task and phrasing of episode `i` of a recording with base seed `seed`.
+pub fn episode_plan(
+    families: &[TaskFamily],
+    i: usize,
+    seed: u64,
+    split: Split,
+) -> (Task, usize, u64) {
+    let ep_seed = derive_seed(seed, i as u64);
+    let family = families[i % families.len()];
+    let task = Task::sample(family, &mut Rng::new(derive_seed(ep_seed, 1)));
+    let mut r = Rng::new(derive_seed(ep_seed, 4));
+    let phrasing = match split {
+        Split::Train => r.below(HELD_OUT_FROM),
+        Split::HeldOut => HELD_OUT_FROM + r.below(PHRASINGS - HELD_OUT_FROM),
+    };
+    (task, phrasing, ep_seed)
+}
+
+/// Record `episodes` expert episodes cycling through `families` into `dir` (created if needed).
+/// Same arguments → byte-identical files.
+pub fn record(
+    dir: &Path,
+    cfg: &DeviceConfig,
+    families: &[TaskFamily],
+    episodes: usize,
+    seed: u64,
+    camera: Camera,
+    split: Split,
+) -> Result<Index, DatasetError> {
+    let mut writer = Writer::create(dir, cfg.arm.joints.len(), camera)?;
+    for i in 0..episodes {
+        let (task, phrasing, ep_seed) = episode_plan(families, i, seed, split);
+        let ep = record_episode(cfg, &task, phrasing, ep_seed, camera);
+        writer.write(ep)?;
+    }
+    writer.finish()
+}
+
+/// Writes episode files one by one, then `index.json`.
+#[derive(Debug)]
+pub struct Writer {
+    dir: PathBuf,
+    index: Index,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl Writer {
+    /// Start a data set in `dir` for `joints` joints and `camera`'s image size.
+    pub fn create(dir: &Path, joints: usize, camera: Camera) -> Result<Writer, DatasetError> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        Ok(Writer {
+            dir: dir.to_path_buf(),
+            index: Index {
+                format: FORMAT,
+                image_height: camera.height,
+                image_width: camera.width,
+                joints,
+                action_dim: joints + 1,
+                episodes: Vec::new(),
+            },
+        })
+    }
+
+    /// Write one episode as the next file; returns its index entry.
+    pub fn write(&mut self, mut ep: Episode) -> Result<EpisodeInfo, DatasetError> {
+        ep.info.file = format!("ep_{:05}.safetensors", self.index.episodes.len());
+        let path = self.dir.join(&ep.info.file);
+        let bytes = encode_episode(&ep);
+        std::fs::write(&path, bytes).map_err(io_err(&path))?;
+        self.index.episodes.push(ep.info.clone());
+        Ok(ep.info)
+    }
+
+    /// Write `index.json` and return the index.
+    pub fn finish(self) -> Result<Index, DatasetError> {
+        let path = self.dir.join("index.json");
+        let mut text =
+            serde_json::to_string_pretty(&self.index).map_err(|e| DatasetError::Index {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+        text.push('\n');
+        std::fs::write(&path, text).map_err(io_err(&path))?;
+        Ok(self.index)
+    }
+}
+
+/// The safetensors bytes of an episode, deterministic: header keys in sorted order, f32 tensors
+/// first so they stay 4-byte aligned.
+pub fn encode_episode(ep: &Episode) -> Vec<u8> {
+    let t = ep.info.steps;
+    let (j, s) = (ep.joints, ep.info.subtasks);
+    let f32_bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+    // (name, dtype, shape, bytes) in data order.
+    let tensors: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = vec![
+        ("actions", "F32", vec![t, j + 1], f32_bytes(&ep.actions)),
+        (
+            "gripper_opening_mm",
+            "F32",
+            vec![t],
+            f32_bytes(&ep.gripper_opening_mm),
+        ),
+        (
+            "joint_positions",
+            "F32",
+            vec![t, j],
+            f32_bytes(&ep.joint_positions),
+        ),
+        (
+            "frames",
+            "U8",
+            vec![t, 3, ep.height, ep.width],
+            ep.frames.clone(),
+        ),
+        ("subtask_done", "U8", vec![t, s], ep.subtask_done.clone()),
+    ];
+    let i = &ep.info;
+    let meta: Vec<(&str, String)> = vec![
+        ("family", i.family.clone()),
+        ("file", i.file.clone()),
+        ("held_out", i.held_out.to_string()),
+        ("instruction", i.instruction.clone()),
+        ("phrasing", i.phrasing.to_string()),
+        ("seed", i.seed.to_string()),
+        ("steps", i.steps.to_string()),
+        ("subtasks", i.subtasks.to_string()),
+        ("subtasks_done", i.subtasks_done.to_string()),
+        ("success", i.success.to_string()),
+        ("task", i.task.clone()),
+    ];
+    let mut header = String::from("{\"__metadata__\":{");
+    for (k, (key, value)) in meta.iter().enumerate() {
+        if k > 0 {
+            header.push(',');
+        }
+        header.push_str(&serde_json::Value::from(*key).to_string());
+        header.push(':');
+        header.push_str(&serde_json::Value::from(value.as_str()).to_string());
+    }
+    header.push('}');
+    let mut offsets = Vec::new();
+    let mut at = 0usize;
+    for (_, _, _, bytes) in &tensors {
+        offsets.push((at, at + bytes.len()));
+        at += bytes.len();
+    }
+    let mut order: Vec<usize> = (0..tensors.len()).collect();
+    order.sort_by_key(|&k| tensors[k].0);
+    for k in order {
+        let (name, dtype, shape, _) = &tensors[k];
+        let shape: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+        header.push_str(&format!(
+            ",\"{name}\":{{\"dtype\":\"{dtype}\",\"shape\":[{}],\"data_offsets\":[{},{}]}}",
+            shape.join(","),
+            offsets[k].0,
+            offsets[k].1
+        ));
+    }
+    header.push('}');
+    while header.len() % 8 != 0 {
+        header.push(' ');
+    }
+    let mut out = Vec::with_capacity(8 + header.len() + at);
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for (_, _, _, bytes) in &tensors {
+        out.extend_from_slice(bytes);
+    }
+    out
+}
+
+/// A data set opened for reading.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    dir: PathBuf,
+    index: Index,
+}
+
+impl Dataset {
+    /// Open a data set directory (reads `index.json` only).
+    pub fn open(dir: &Path) -> Result<Dataset, DatasetError> {
+        let path = dir.join("index.json");
+        let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+        let index: Index = serde_json::from_str(&text).map_err(|e| DatasetError::Index {
+            path: path.clone(),
+            message: format!("line {}: {e}", e.line()),
+        })?;
+        let bad = |message: String| DatasetError::Index {
+            path: path.clone(),
+            message,
+        };
+        if index.format != FORMAT {
+            return Err(bad(format!(
+                "format {} is not supported (this reader reads {FORMAT})",
+                index.format
+            )));
+        }
+        if index.action_dim != index.joints + 1 || index.image_height == 0 || index.image_width == 0
+        {
+            return Err(bad(
+                "image size must be non-zero and action_dim must be joints + 1".into(),
+            ));
+        }
+        Ok(Dataset {
+            dir: dir.to_path_buf(),
+            index,
+        })
+    }
+
+    /// The index entries.
+    pub fn episodes(&self) -> &[EpisodeInfo] {
+        &self.index.episodes
+    }
+
+    /// The whole index (image size, joints).
+    pub fn index(&self) -> &Index {
+        &self.index
+    }
+
+    /// Number of episodes.
+    pub fn len(&self) -> usize {
+        self.index.episodes.len()
+    }
+
+    /// Whether the data set has no episodes.
+    pub fn is_empty(&self) -> bool {
+        self.index.episodes.is_empty()
+    }
+
+    /// Read episode `i` from its file, checking every tensor against the index.
+    pub fn load(&self, i: usize) -> Result<Episode, DatasetError> {
+        let info = self
+            .index
+            .episodes
+            .get(i)
+            .ok_or(DatasetError::NoSuchEpisode {
+                index: i,
+                count: self.len(),
+            })?;
+        load_file(&self.dir.join(&info.file), Some(info), &self.index)
+    }
+
+    /// Iterate over all episodes, loading one file at a time.
+    pub fn iter(&self) -> impl Iterator<Item = Result<Episode, DatasetError>> + '_ {
+        (0..self.len()).map(|i| self.load(i))
+    }
+}
+
+/// Read one episode file on its own (e.g. for `dynamind-sim render`), taking sizes from its shapes.
+pub fn load_episode_file(path: &Path) -> Result<Episode, DatasetError> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let bad = |message: String| DatasetError::Episode {
+        path: path.to_path_buf(),
+        message,
+    };
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let frames = st
+        .tensor("frames")
+        .map_err(|e| bad(format!("tensor frames: {e}")))?;
+    let actions = st
+        .tensor("actions")
+        .map_err(|e| bad(format!("tensor actions: {e}")))?;
+    let (fs, as_) = (frames.shape().to_vec(), actions.shape().to_vec());
+    if fs.len() != 4 || as_.len() != 2 || as_[1] == 0 {
+        return Err(bad(format!(
+            "frames shape {fs:?} / actions shape {as_:?} are not [T,3,H,W] / [T,A]"
+        )));
+    }
+    let index = Index {
+        format: FORMAT,
+        image_height: fs[2],
+        image_width: fs[3],
+        joints: as_[1] - 1,
+        action_dim: as_[1],
+        episodes: Vec::new(),
+    };
+    drop(st);
+    decode(path, &bytes, None, &index)
+}
+
+fn load_file(
+    path: &Path,
+    info: Option<&EpisodeInfo>,
+    index: &Index,
+) -> Result<Episode, DatasetError> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    decode(path, &bytes, info, index)
+}
+
+fn decode(
+    path: &Path,
+    bytes: &[u8],
+    info: Option<&EpisodeInfo>,
+    index: &Index,
+) -> Result<Episode, DatasetError> {
+    use safetensors::Dtype;
+    let bad = |message: String| DatasetError::Episode {
+        path: path.to_path_buf(),
+        message,
+    };
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| bad(format!("bad header: {e}")))?;
+    let info = match info {
+        Some(i) => i.clone(),
+        None => info_from_metadata(meta.metadata().as_ref()).map_err(bad)?,
+    };
+    let (t, s, j) = (info.steps, info.subtasks, index.joints);
+    let (h, w) = (index.image_height, index.image_width);
+    let get = |name: &str, dtype: Dtype, shape: &[usize]| -> Result<Vec<u8>, DatasetError> {
+        let v = st
+            .tensor(name)
+            .map_err(|e| bad(format!("tensor {name}: {e}")))?;
+        if v.dtype() != dtype || v.shape() != shape {
+            return Err(bad(format!(
+                "tensor {name} is {:?} {:?}, the index says {dtype:?} {shape:?}",
+                v.dtype(),
+                v.shape()
+            )));
+        }
+        Ok(v.data().to_vec())
+    };
+    let f32s = |b: Vec<u8>| -> Vec<f32> {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    };
+    Ok(Episode {
+        frames: get("frames", Dtype::U8, &[t, 3, h, w])?,
+        actions: f32s(get("actions", Dtype::F32, &[t, j + 1])?),
+        joint_positions: f32s(get("joint_positions", Dtype::F32, &[t, j])?),
+        gripper_opening_mm: f32s(get("gripper_opening_mm", Dtype::F32, &[t])?),
+        subtask_done: get("subtask_done", Dtype::U8, &[t, s])?,
+        info,
+        height: h,
+        width: w,
+        joints: j,
+    })
+}
+
+fn info_from_metadata(
+    meta: Option<&std::collections::HashMap<String, String>>,
+) -> Result<EpisodeInfo, String> {
+    let meta = meta.ok_or("no __metadata__ in the header")?;
+    let get = |k: &str| {
+        meta.get(k)
+            .cloned()
+            .ok_or(format!("metadata field {k:?} is missing"))
+    };
+    let num = |k: &str| -> Result<u64, String> {
+        get(k)?
+            .parse()
+            .map_err(|_| format!("metadata field {k:?} is not a number"))
+    };
+    let flag = |k: &str| -> Result<bool, String> {
+        get(k)?
+            .parse()
+            .map_err(|_| format!("metadata field {k:?} is not true/false"))
+    };
+    Ok(EpisodeInfo {
+        file: get("file")?,
+        task: get("task")?,
+        family: get("family")?,
+        instruction: get("instruction")?,
+        phrasing: num("phrasing")? as usize,
+        held_out: flag("held_out")?,
+        steps: num("steps")? as usize,
+        success: flag("success")?,
+        subtasks: num("subtasks")? as usize,
+        subtasks_done: num("subtasks_done")? as usize,
+        seed: num("seed")?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn families() -> Vec<TaskFamily> {
+        TaskFamily::ALL.to_vec()
+    }
+
+    #[test]
+    fn same_seed_gives_identical_bytes_and_a_different_seed_does_not() {
+        let cfg = crate::default_config();
+        let (a, b, c) = (
+            tempfile::tempdir().unwrap(),
+            tempfile::tempdir().unwrap(),
+            tempfile::tempdir().unwrap(),
+        );
+        let cam = Camera::new(32, 32);
+        record(a.path(), &cfg, &families(), 5, 42, cam, Split::Train).unwrap();
+        record(b.path(), &cfg, &families(), 5, 42, cam, Split::Train).unwrap();
+        record(c.path(), &cfg, &families(), 5, 43, cam, Split::Train).unwrap();
+        for f in ["index.json", "ep_00000.safetensors", "ep_00004.safetensors"] {
+            let (x, y, z) = (
+                std::fs::read(a.path().join(f)).unwrap(),
+                std::fs::read(b.path().join(f)).unwrap(),
+                std::fs::read(c.path().join(f)).unwrap(),
+            );
+            assert_eq!(x, y, "{f} differs between two recordings with one seed");
+            assert_ne!(x, z, "{f} is the same for another seed");
+        }
+    }
+
+    #[test]
+    fn episodes_read_back_with_the_shapes_and_values_written() {
+        let cfg = crate::default_config();
+        let dir = tempfile::tempdir().unwrap();
+        let cam = Camera::new(64, 64);
+        let index = record(dir.path(), &cfg, &families(), 5, 7, cam, Split::HeldOut).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        assert_eq!(ds.len(), 5);
+        assert_eq!(ds.index(), &index);
+        for (i, ep) in ds.iter().enumerate() {
+            let ep = ep.unwrap();
+            let (task, phrasing, seed) = episode_plan(&families(), i, 7, Split::HeldOut);
+            assert_eq!(ep.info.task, task.id());
+            assert!(ep.info.held_out && is_held_out(phrasing));
+            assert!(ep.info.success, "{}", ep.info.task);
+            let again = record_episode(&cfg, &task, phrasing, seed, cam);
+            assert_eq!(ep.frames, again.frames);
+            assert_eq!(ep.actions, again.actions);
+            assert!(ep.subtask_flags(ep.steps() - 1).iter().all(|&f| f == 1));
+            assert!(ep.subtask_flags(0).iter().all(|&f| f == 0));
+            assert_eq!(ep.frame(0).len(), 3 * 64 * 64);
+            assert_eq!(ep.action(0).len(), 4);
+            assert!(ep.gripper_opening_mm[0] > 79.0);
+            let solo = load_episode_file(&dir.path().join(&ep.info.file)).unwrap();
+            assert_eq!(solo, ep, "metadata carries the index entry");
+        }
+        assert!(matches!(
+            ds.load(5),
+            Err(DatasetError::NoSuchEpisode { index: 5, count: 5 })
+        ));
+    }
+
+    #[test]
+    fn corrupt_files_are_refused_naming_the_file_and_tensor() {
+        let cfg = crate::default_config();
+        let dir = tempfile::tempdir().unwrap();
+        record(
+            dir.path(),
+            &cfg,
+            &[TaskFamily::Reach],
+            1,
+            1,
+            Camera::new(16, 16),
+            Split::Train,
+        )
+        .unwrap();
+        let idx = dir.path().join("index.json");
+        let text = std::fs::read_to_string(&idx).unwrap();
+        std::fs::write(
+            &idx,
+            text.replace("\"joints\": 3", "\"joints\": 2")
+                .replace("\"action_dim\": 4", "\"action_dim\": 3"),
+        )
+        .unwrap();
+        let e = Dataset::open(dir.path())
+            .unwrap()
+            .load(0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ep_00000.safetensors") && e.contains("tensor actions"),
+            "{e}"
+        );
+        std::fs::write(&idx, "{\"format\": 2}").unwrap();
+        let e = Dataset::open(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("index.json"), "{e}");
+        std::fs::write(dir.path().join("ep_00000.safetensors"), b"garbage").unwrap();
+        let e = load_episode_file(&dir.path().join("ep_00000.safetensors"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a safetensors file"), "{e}");
+    }
+}

@@ -11,9 +11,10 @@
 //! block (opposite the goal), close, push along the block→goal line while re-centring; if the
 //! block slips sideways, open and re-approach.
 
-use crate::rng::Rng;
-use crate::tasks::{SubtaskKind, Task};
+use crate::rng::{Rng, derive_seed};
+use crate::tasks::{SubtaskKind, Task, TaskFamily};
 use crate::world::{BLOCK_RADIUS_M, PUSH_STANDOFF_M, TIP_RADIUS_M, World, unit};
+use dynamind_firmware_config::DeviceConfig;
 
 /// How the expert moves this tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -297,45 +298,126 @@ impl Expert {
     }
 }
 
+/// The expert's measured performance on one family.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EvalReport {
+    /// The family.
+    pub family: TaskFamily,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes that ended in success within the step budget.
+    pub successes: usize,
+    /// Median episode length (ticks).
+    pub median_steps: usize,
+    /// Longest episode (ticks).
+    pub max_steps: usize,
+}
+
+impl EvalReport {
+    /// Success rate in `[0, 1]`.
+    pub fn rate(&self) -> f64 {
+        self.successes as f64 / self.episodes.max(1) as f64
+    }
+}
+
+/// Run the expert on `episodes` seeded episodes of `family` (tasks, layouts and styles drawn as
+/// [`crate::dataset::record`] draws them, without rendering) and count successes.
+pub fn evaluate(cfg: &DeviceConfig, family: TaskFamily, episodes: usize, seed: u64) -> EvalReport {
+    let dt_s = 1.0 / cfg.control.rate_hz.max(1) as f32;
+    let mut lengths = Vec::with_capacity(episodes);
+    let mut successes = 0;
+    for i in 0..episodes {
+        let (task, _, ep_seed) =
+            crate::dataset::episode_plan(&[family], i, seed, crate::dataset::Split::Train);
+        let mut world = World::new(cfg, &task, derive_seed(ep_seed, 2));
+        let mut expert = Expert::new(&task, derive_seed(ep_seed, 3));
+        let j = world.joint_count();
+        let mut action = vec![0.0; j + 1];
+        let max = crate::env::max_steps(&task);
+        let mut t = 0;
+        while t < max && !world.success() {
+            expert.act_into(&world, &mut action);
+            world.set_joint_targets(&action[..j]);
+            world.set_gripper_closed(action[j] > 0.5);
+            world.step(dt_s);
+            t += 1;
+        }
+        successes += usize::from(world.success());
+        lengths.push(t);
+    }
+    lengths.sort_unstable();
+    EvalReport {
+        family,
+        episodes,
+        successes,
+        median_steps: lengths.get(lengths.len() / 2).copied().unwrap_or(0),
+        max_steps: lengths.last().copied().unwrap_or(0),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::tasks::TaskFamily;
 
-    /// Run the expert on `episodes` seeded episodes of `family`; returns the success count.
-    fn successes(family: TaskFamily, episodes: u64) -> (usize, usize) {
+    #[test]
+    fn expert_solves_every_family_at_least_98_percent() {
         let cfg = crate::default_config();
-        let mut ok = 0;
-        let mut longest = 0;
-        for e in 0..episodes {
-            let seed = crate::rng::derive_seed(1000, e);
-            let task = Task::sample(family, &mut Rng::new(seed));
-            let mut w = World::new(&cfg, &task, seed);
-            let mut x = Expert::new(&task, seed ^ 1);
-            let max = crate::env::max_steps(&task);
-            let mut t = 0;
-            while t < max && !w.success() {
+        for fam in TaskFamily::ALL {
+            let r = evaluate(&cfg, fam, 50, 1000);
+            assert!(r.successes * 100 >= 98 * r.episodes, "{r:?}");
+            let budget = if fam == TaskFamily::Composite {
+                250
+            } else {
+                80
+            };
+            assert!(r.median_steps <= budget, "{r:?}");
+        }
+    }
+
+    #[test]
+    fn expert_style_varies_with_the_seed() {
+        let cfg = crate::default_config();
+        let task = Task::from_id("pick_place_bin/red").unwrap();
+        let world = World::new(&cfg, &task, 1);
+        let run = |seed| {
+            let mut w = world.clone();
+            let mut x = Expert::new(&task, seed);
+            let mut trace = Vec::new();
+            while !w.success() && trace.len() < 200 {
                 let a = x.act(&w);
                 w.set_joint_targets(&a[..3]);
                 w.set_gripper_closed(a[3] > 0.5);
                 w.step(0.05);
-                t += 1;
+                trace.push(a);
             }
-            longest = longest.max(t);
-            ok += usize::from(w.success());
-        }
-        (ok, longest)
+            assert!(w.success());
+            trace
+        };
+        assert_eq!(run(1), run(1));
+        assert_ne!(run(1), run(2));
     }
 
     #[test]
-    fn expert_solves_every_family_at_least_98_percent() {
-        for fam in TaskFamily::ALL {
-            let n = 50;
-            let (ok, longest) = successes(fam, n);
-            assert!(
-                ok * 100 >= 98 * n as usize,
-                "{fam}: {ok}/{n} (longest {longest} ticks)"
-            );
+    fn expert_targets_respect_the_max_step_limit() {
+        let cfg = crate::default_config();
+        let task = Task::from_id("push/red/left+pick_place_bin/blue").unwrap();
+        let mut w = World::new(&cfg, &task, 8);
+        let mut x = Expert::new(&task, 8);
+        let mut prev = w.joint_positions().to_vec();
+        while !w.success() {
+            let a = x.act(&w);
+            for (i, j) in cfg.arm.joints.iter().enumerate() {
+                assert!(
+                    (a[i] - prev[i]).abs() <= j.max_step_rad,
+                    "joint {i}: {} -> {}",
+                    prev[i],
+                    a[i]
+                );
+            }
+            prev = a[..3].to_vec();
+            w.set_joint_targets(&a[..3]);
+            w.set_gripper_closed(a[3] > 0.5);
+            w.step(0.05);
         }
     }
 }
