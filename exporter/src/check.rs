@@ -39,7 +39,8 @@ pub fn load(role: GraphRole, onnx: &[u8]) -> Result<Plan, ExportError> {
         .map_err(terr(role))
 }
 
-fn inputs(spec: &ModelSpec, role: GraphRole, case: &Case) -> Result<TVec<TValue>, ExportError> {
+/// A case's inputs as tract values shaped per `expected_io`.
+pub fn inputs(spec: &ModelSpec, role: GraphRole, case: &Case) -> Result<TVec<TValue>, ExportError> {
     let (infos, _) = spec.expected_io(role);
     infos
         .iter()

@@ -19,11 +19,50 @@
 //! |---|---|---|
 //! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
 //! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
-//! | other linears (scorer, projections, q/k/v/o, feed-forward, heads) | see [`quant::Forms`] and the measured table below | |
-//! | LayerNorm, Softmax, attention scores, residual adds | f32 | Softmax/LayerNorm must never sit between Q/DQ in tract 0.23.10 |
+//! | other linears (projections, q/k/v/o, cross v/o, feed-forward, heads) | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels without calibration of the transformer activations; needed for size (below) |
+//! | FrameScorer (2 tiny layers, 1.3% of the weights) | f32 | quantising it adds 2 quantiser ops per frame (+20 to +100 µs measured, noisy) for 23 KB |
+//! | LayerNorm, Softmax, attention scores, residual adds, mask selection | f32 | Softmax/LayerNorm must never sit between Q/DQ in tract 0.23.10 |
 //!
-//! MEASUREMENTS: filled in from `cargo run -p dynamind-exporter --release -- …` (see README
-//! section in the crate docs below).
+//! Weights are u8 with zero point 128 (symmetric ±127) and one f32 scale per output channel;
+//! both operands of every integer op are u8 with scalar zero points, the combination tract
+//! 0.23.10 accepts for QLinearConv and MatMulInteger (mixed u8/s8 convs fail to load).
+//!
+//! ## Measured (2026-12-13, this 2-core x86 build machine shared with four other builds, load
+//! 2–5, single-threaded tract, dev profile = dependencies at opt-level 2)
+//!
+//! Random-weight demo-sized model (`fixture::demo_spec`: D = 128, 64×64, convs 16/32/64/64,
+//! K = 16, L = 8, 1 layer, ff 256), tract median of 500 runs and max abs error vs the reference
+//! golden, one layer kind switched at a time
+//! (`cargo run -p dynamind-exporter --example random_run -- /tmp/exp/runs/demo demo 1` then
+//! `cargo run -p dynamind-exporter --example forms -- /tmp/exp/runs/demo 500`):
+//!
+//! | forms | frame µs | reason µs | act µs | frame err (emb) | reason err | act err | KB |
+//! |---|---|---|---|---|---|---|---|
+//! | fp32 | 635 | 327 | 503 | 3.0e-7 | 1.7e-6 | 1.2e-6 | 2551 |
+//! | **int8 default (all but scorer)** | 1244 | 1058 | 815 | 3.7e-3 | 6.1e-2 | 3.7e-2 | 721 |
+//! | all int8 | 1491 | 675 | 793 | 3.7e-3 | 6.1e-2 | 3.7e-2 | 697 |
+//! | conv QLinearConv + fc static MatMulInteger | 1265 | 348 | 416 | 3.7e-3 | 1.7e-6 | 1.2e-6 | 1855 |
+//! | conv QLinearConv, fc f32 | 1212 | 321 | 352 | 3.4e-3 | 1.7e-6 | 1.2e-6 | 2238 |
+//! | encoder fc dynamic int8 only | 638 | 291 | 334 | 2.2e-3 | 1.7e-6 | 1.2e-6 | 2168 |
+//! | scorer dynamic int8 only | 654 | 276 | 323 | 3.0e-7 | 1.7e-6 | 1.2e-6 | 2528 |
+//! | attention dynamic int8 only | 592 | 601 | 815 | 3.0e-7 | 4.5e-2 | 2.5e-2 | 1986 |
+//! | feed-forward dynamic int8 only | 589 | 466 | 479 | 3.0e-7 | 2.4e-2 | 1.1e-2 | 2171 |
+//! | projections+heads dynamic int8 only | 609 | 332 | 468 | 3.0e-7 | 2.9e-2 | 2.3e-2 | 2361 |
+//! | all linears weight-only (u8 + DequantizeLinear, f32 compute) | 588 | 298 | 330 | 2.0e-3 | 2.8e-2 | 1.5e-2 | 1007 |
+//!
+//! criterion (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, same machine,
+//! heavier load): frame 1.12 ms fp32 / 2.17 ms int8, reason 646 µs / 1.01 ms, act 598 µs /
+//! 1.45 ms.
+//!
+//! Reading: on x86 at batch 1 every int8 form is slower than tract's fp32 (the QLinearConv
+//! chain doubles the frame graph; dynamic quantisation adds 150–300 µs per transformer), as the
+//! design notes predicted; the weight-only form keeps fp32 speed but computes in f32, so it is
+//! not what `--precision int8` means. The ≥ 3× size target needs the attention and
+//! feed-forward weights in int8 (they are most of the transformer weights): with attention in
+//! f32 the bundle is only ~2× smaller. So `int8` = every conv and linear layer in int8 compute
+//! except the scorer ([`quant::Forms::INT8`]); on x86 the fp32 bundle is the faster one, and the
+//! int8 bundle is the small one (3.5× smaller), whose speed on the ARM box (NEON int8 kernels)
+//! must be measured there — emulated timings mean nothing.
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 

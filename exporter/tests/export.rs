@@ -447,3 +447,66 @@ fn fixture_golden_frames_are_u8_images_of_the_spec_size() {
     // Reason runs at t = 0 and whenever a window of C = 2 frames closes (12 ticks → 1 + 6).
     assert_eq!(g.cases[&GraphRole::Reason].len(), 2 * 7);
 }
+
+/// A minimal data set (CONTRACTS.md §1) holding only what calibration reads.
+fn write_dataset(dir: &Path, h: usize, w: usize, t: usize) {
+    std::fs::create_dir_all(dir).unwrap();
+    let index = serde_json::json!({
+        "format": 1, "image_height": h, "image_width": w, "joints": 3, "action_dim": 4,
+        "episodes": [{ "file": "ep_00000.safetensors", "steps": t }]
+    });
+    std::fs::write(dir.join("index.json"), index.to_string()).unwrap();
+    let frames: Vec<u8> = (0..t * 3 * h * w).map(|i| (i * 37 % 251) as u8).collect();
+    write_safetensors(
+        &dir.join("ep_00000.safetensors"),
+        &[(
+            "frames".into(),
+            safetensors::Dtype::U8,
+            vec![t, 3, h, w],
+            frames,
+        )],
+        None,
+    )
+    .unwrap();
+}
+
+#[test]
+fn int8_calibrates_on_a_data_set_and_refuses_one_of_the_wrong_image_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 8);
+    let data = tmp.path().join("data");
+    write_dataset(&data, 32, 32, 5);
+    let o = ExportOptions {
+        calibration: Some(CalibrationSource::Dataset(data)),
+        ..opts(Precision::Int8)
+    };
+    let r = export(&run, &tmp.path().join("b8"), &o).unwrap();
+    let conv_out = r.manifest.graphs[0]
+        .quantisation
+        .iter()
+        .find(|q| q.tensor == "encoder.convs.0.output")
+        .unwrap();
+    assert!(conv_out.scale[0] > 0.0 && conv_out.scale[0].is_finite());
+    let wrong = tmp.path().join("wrong");
+    write_dataset(&wrong, 64, 64, 2);
+    let o = ExportOptions {
+        calibration: Some(CalibrationSource::Dataset(wrong)),
+        ..opts(Precision::Int8)
+    };
+    let e = export(&run, &tmp.path().join("b8x"), &o).unwrap_err();
+    assert!(matches!(e, ExportError::Calibration { .. }), "{e}");
+    assert!(
+        e.to_string().contains("ep_00000.safetensors") && e.to_string().contains("[T, 3, 32, 32]"),
+        "{e}"
+    );
+    let e = export(
+        &run,
+        &tmp.path().join("b8y"),
+        &ExportOptions {
+            calibration: Some(CalibrationSource::Dataset(tmp.path().join("absent"))),
+            ..opts(Precision::Int8)
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("absent/index.json"), "{e}");
+}
