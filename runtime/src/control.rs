@@ -1,5 +1,5 @@
 //! The control loop, in the order a tick runs: read the bus → read the newest camera frame →
-//! engine step → safety filter → send commands → heartbeat → trace.
+//! engine step → safety filter → heartbeat → send commands → trace.
 //!
 //! Time and the bus are injected: `dynamind run` passes a [`MonotonicClock`] and SocketCAN, the
 //! demo and the tests a [`SimClock`] and the virtual bus, so every safety rule can be driven
@@ -125,6 +125,15 @@ impl Policy for Engine {
     }
     fn info(&self) -> Option<&StepInfo> {
         Some(Engine::info(self))
+    }
+}
+
+impl<P: Policy + ?Sized> Policy for &mut P {
+    fn step(&mut self, image: &[u8]) -> Result<&[f32], EngineError> {
+        (**self).step(image)
+    }
+    fn info(&self) -> Option<&StepInfo> {
+        (**self).info()
     }
 }
 
@@ -455,17 +464,8 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             Mode::WaitingForFeedback | Mode::ShutDown => command = None,
         }
 
-        // 4. Send: the command (or hold), or disable frames while e-stopped.
-        match (self.mode, command) {
-            (Mode::EStopped, Some(cmd)) => self.send_command(&cmd, false),
-            (Mode::Running | Mode::Holding, Some(cmd)) => {
-                self.send_command(&cmd, true);
-                self.last_safe = Some(cmd);
-            }
-            _ => {}
-        }
-
-        // 5. Heartbeat on its own period.
+        // 4. Heartbeat on its own period, before the commands: firmware that just (re)gained our
+        // heartbeat then accepts this tick's commands.
         if start >= self.next_heartbeat_us {
             self.send_heartbeat();
             let hb = u64::from(self.cfg.control.heartbeat_period_ms) * 1000;
@@ -478,6 +478,16 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             if self.next_heartbeat_us <= start {
                 self.next_heartbeat_us = start + hb;
             }
+        }
+
+        // 5. Send: the command (or hold), or disable frames while e-stopped.
+        match (self.mode, command) {
+            (Mode::EStopped, Some(cmd)) => self.send_command(&cmd, false),
+            (Mode::Running | Mode::Holding, Some(cmd)) => {
+                self.send_command(&cmd, true);
+                self.last_safe = Some(cmd);
+            }
+            _ => {}
         }
 
         let work_us = clock.now_us().saturating_sub(start);

@@ -6,6 +6,7 @@
 pub mod alloc_probe;
 pub mod can;
 pub mod control;
+pub mod demo;
 pub mod engine;
 pub mod frames;
 pub mod safety;

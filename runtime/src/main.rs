@@ -1,5 +1,16 @@
-//! `dynamind`: the DynaMind Edge runtime binary.
-fn main() -> std::process::ExitCode {
-    eprintln!("dynamind: not built yet");
-    std::process::ExitCode::from(2)
+//! `dynamind`: the DynaMind Edge runtime binary (see `dynamind --help`).
+#![deny(unsafe_code)]
+
+mod cli;
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    match cli::run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("dynamind: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }
