@@ -7,6 +7,7 @@
 use crate::rng::Rng;
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::ModelSpec;
+use std::path::Path;
 
 /// One demonstration held in memory.
 #[derive(Debug, Clone)]
@@ -21,6 +22,90 @@ pub struct Episode {
     pub instruction: String,
     /// Task family name (for reporting).
     pub family: String,
+}
+
+/// Errors reading a demonstration data set.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DataError {
+    /// The sim's reader refused the data set.
+    #[error("data set {dir}: {message}")]
+    Read {
+        /// Directory.
+        dir: String,
+        /// What was wrong.
+        message: String,
+    },
+    /// The data do not fit the model spec.
+    #[error("data set {dir}, episode {episode}: {message}")]
+    Mismatch {
+        /// Directory.
+        dir: String,
+        /// Episode file.
+        episode: String,
+        /// What was wrong.
+        message: String,
+    },
+}
+
+/// Load every episode of a data set directory (CONTRACTS §1) and check it against `spec`.
+pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataError> {
+    let d = dir.display().to_string();
+    let ds = dynamind_sim::dataset::Dataset::open(dir).map_err(|e| DataError::Read {
+        dir: d.clone(),
+        message: e.to_string(),
+    })?;
+    let entries = ds.episodes().to_vec();
+    let mut out = Vec::with_capacity(entries.len());
+    let (h, w, a) = (
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+        spec.action_dim(),
+    );
+    for (i, entry) in entries.iter().enumerate() {
+        let mismatch = |message: String| DataError::Mismatch {
+            dir: d.clone(),
+            episode: entry.file.clone(),
+            message,
+        };
+        let ep = ds.load(i).map_err(|e| DataError::Read {
+            dir: d.clone(),
+            message: e.to_string(),
+        })?;
+        let t = ep.steps();
+        if t == 0 {
+            return Err(mismatch("episode has no steps".into()));
+        }
+        if ep.frames.len() != t * 3 * h * w {
+            return Err(mismatch(format!(
+                "frames hold {} bytes, expected {t}×3×{h}×{w} for the model spec",
+                ep.frames.len()
+            )));
+        }
+        if ep.actions.len() != t * a {
+            return Err(mismatch(format!(
+                "actions hold {} values, expected {t}×{a} (joints + gripper)",
+                ep.actions.len()
+            )));
+        }
+        if ep.actions.iter().any(|v| !v.is_finite()) {
+            return Err(mismatch("actions contain NaN or Inf".into()));
+        }
+        out.push(Episode {
+            frames: ep.frames,
+            actions: ep.actions,
+            steps: t,
+            instruction: entry.instruction.clone(),
+            family: entry.family.clone(),
+        });
+    }
+    if out.is_empty() {
+        return Err(DataError::Read {
+            dir: d,
+            message: "no episodes".into(),
+        });
+    }
+    Ok(out)
 }
 
 /// The instruction embedding `q` (hash-v1) of `text` at width `d`.

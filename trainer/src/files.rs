@@ -54,7 +54,8 @@ pub fn load_model(spec: &ModelSpec, path: &Path, device: &Device) -> Result<Dyna
     if !path.is_file() {
         return Err(err(path, "no such weights file"));
     }
-    let mut model = DynaMind::new(spec, device);
+    // The initial values are overwritten; the seed only keeps init off the shared RNG stream.
+    let mut model = DynaMind::new(spec, device, 0);
     let mut store = SafetensorsStore::from_file(path)
         .allow_partial(false)
         .validate(true);

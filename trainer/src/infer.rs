@@ -292,8 +292,7 @@ mod tests {
         let spec = tiny_spec();
         let (d, c, l, a) = (16, 2, 4, 3);
         let dev = Device::flex();
-        dev.seed(9);
-        let model = DynaMind::new(&spec, &dev);
+        let model = DynaMind::new(&spec, &dev, 9);
         let ep = &synthetic_episodes(&spec, 1, 12, 4)[0];
         let q = embed_instruction(&ep.instruction, d);
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &dev, 0);

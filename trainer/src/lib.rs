@@ -22,9 +22,11 @@
 #![deny(unsafe_code)]
 
 pub mod data;
+pub mod eval;
 pub mod files;
 pub mod infer;
 pub mod losses;
 pub mod model;
+pub mod plot;
 pub mod rng;
 pub mod train;

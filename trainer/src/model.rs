@@ -316,10 +316,14 @@ pub struct DynaMind {
 }
 
 impl DynaMind {
-    /// A freshly initialised model for `spec` (seed the device first for reproducibility).
-    pub fn new(spec: &ModelSpec, device: &Device) -> Self {
+    /// A model for `spec` initialised from `seed` alone: the same seed gives bit-identical weights.
+    pub fn new(spec: &ModelSpec, device: &Device, seed: u64) -> Self {
+        // Burn's seed is process-global, so seeding and initialising must not interleave with
+        // another thread doing the same (parallel tests, several runs in one process).
+        let _guard = INIT_LOCK.lock().unwrap_or_else(|p| p.into_inner());
+        device.seed(seed);
         let d = usize::from(spec.embed_dim);
-        DynaMind {
+        let model = DynaMind {
             encoder: Encoder::new(spec, device),
             scorer: Scorer {
                 fc1: linear(d, usize::from(spec.scorer_hidden), device),
@@ -330,9 +334,14 @@ impl DynaMind {
                 Variant::Bc | Variant::LanguageGoal => None,
             },
             actor: Actor::new(spec, device),
-        }
+        };
+        // Burn initialises parameters lazily; draw them now, while the seed lock is held.
+        model.materialize()
     }
 }
+
+/// Serialises every seeded initialisation in the process (see [`DynaMind::new`]).
+static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// A 1-D index tensor.
 pub fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {
@@ -409,8 +418,11 @@ mod tests {
     fn attention_with_one_memory_token_is_its_projected_value() {
         // With a single memory token softmax is exactly 1, so every query gets o(v(mem)).
         let dev = Device::flex();
-        dev.seed(3);
-        let att = Attention::new(8, 2, &dev);
+        let att = {
+            let _guard = INIT_LOCK.lock().unwrap_or_else(|p| p.into_inner());
+            dev.seed(3);
+            Attention::new(8, 2, &dev).materialize()
+        };
         let mem = tensor((0..8).map(|i| i as f32 * 0.1).collect(), [1, 1, 8], &dev);
         let x = tensor((0..24).map(|i| (i as f32).sin()).collect(), [1, 3, 8], &dev);
         let out = host(att.forward(x, mem.clone(), None));
@@ -428,8 +440,7 @@ mod tests {
         // not depend on anything after them, which is what makes left-aligned padding harmless.
         let spec = tiny_spec();
         let dev = Device::flex();
-        dev.seed(5);
-        let m = DynaMind::new(&spec, &dev);
+        let m = DynaMind::new(&spec, &dev, 5);
         let (d, l, a) = (16, 4, 3);
         let g = tensor(vec![0.3; d], [1, d], &dev);
         let f1: Vec<f32> = (0..l * d).map(|i| (i as f32 * 0.37).sin()).collect();
@@ -476,7 +487,7 @@ mod tests {
         let dev = Device::flex();
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("model.safetensors");
-        crate::files::save_model(&DynaMind::new(&spec, &dev), &path).unwrap();
+        crate::files::save_model(&DynaMind::new(&spec, &dev, 0), &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let mut got: Vec<(String, Vec<usize>)> = st

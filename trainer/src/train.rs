@@ -2,17 +2,20 @@
 //! and checkpoints.
 
 use crate::data::{Batch, Episode, embed_instruction, sample_batch};
+use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, tensor,
 };
 use crate::model::{DynaMind, index_tensor, pick_per_row};
 use crate::rng::Rng;
+use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use dynamind_firmware_config::model::{ModelSpec, Variant, Weighting};
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
 /// Weights of the loss terms (the paper uses 1 for all).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -456,8 +459,7 @@ impl Trainer {
     /// A fresh run: model initialised from `cfg.seed`.
     pub fn new(cfg: TrainConfig, episodes: &[Episode]) -> Self {
         let device = Device::flex().autodiff();
-        device.seed(cfg.seed);
-        let model = DynaMind::new(&cfg.spec, &device);
+        let model = DynaMind::new(&cfg.spec, &device, cfg.seed);
         let optim = AdamWConfig::new()
             .with_weight_decay(cfg.weight_decay)
             .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
@@ -524,6 +526,81 @@ impl Trainer {
     }
 }
 
+/// Checkpoint sub-directory of a run.
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+
+/// What a checkpoint stores besides weights and optimiser state.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CheckpointState {
+    step: usize,
+    rng: Rng,
+    config: TrainConfig,
+}
+
+impl Trainer {
+    /// Write weights (burn record, keeps parameter ids so the optimiser state lines up), AdamW
+    /// state and sampling state into `dir`.
+    pub fn save_checkpoint(&self, dir: &Path) -> Result<(), FileError> {
+        let e = |f: &str, m: String| FileError {
+            file: dir.join(f),
+            message: m,
+        };
+        std::fs::create_dir_all(dir).map_err(|x| e("", x.to_string()))?;
+        self.model()
+            .clone()
+            .save_file(dir.join("model"))
+            .map_err(|x| e("model", x.to_string()))?;
+        self.optim
+            .save(dir.join("optim"))
+            .map_err(|x| e("optim", x.to_string()))?;
+        let state = CheckpointState {
+            step: self.step,
+            rng: self.rng.clone(),
+            config: self.cfg.clone(),
+        };
+        write_json(&dir.join("state.json"), &state)
+    }
+
+    /// Continue a run from the checkpoint in `dir`. The checkpoint's configuration must equal
+    /// `cfg` except for `steps` (a run may be extended).
+    pub fn resume(cfg: TrainConfig, episodes: &[Episode], dir: &Path) -> Result<Self, FileError> {
+        let file = dir.join("state.json");
+        let e = |f: &Path, m: String| FileError {
+            file: f.to_path_buf(),
+            message: m,
+        };
+        let text =
+            std::fs::read_to_string(&file).map_err(|x| e(&file, format!("cannot read: {x}")))?;
+        let state: CheckpointState =
+            serde_json::from_str(&text).map_err(|x| e(&file, format!("line {}: {x}", x.line())))?;
+        let mut old = state.config.clone();
+        old.steps = cfg.steps;
+        if old != cfg {
+            return Err(e(
+                &file,
+                "the checkpoint was written with a different training configuration; \
+                 use the same flags (only --steps may change) or a new --out"
+                    .into(),
+            ));
+        }
+        let mut tr = Trainer::new(cfg, episodes);
+        let model = tr
+            .model()
+            .clone()
+            .try_load_file(dir.join("model"))
+            .map_err(|x| e(&dir.join("model"), x.to_string()))?;
+        tr.set_model(model);
+        let optim = std::mem::replace(&mut tr.optim, AdamWConfig::new().init());
+        tr.optim = optim
+            .load(dir.join("optim"))
+            .map_err(|x| e(&dir.join("optim"), x.to_string()))?;
+        tr.step = state.step;
+        tr.rng = state.rng;
+        Ok(tr)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -574,6 +651,41 @@ mod tests {
         assert!(
             mean(&cons[50..]) < mean(&cons[..10]),
             "consistency loss must fall too"
+        );
+    }
+
+    #[test]
+    fn resume_continues_exactly() {
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 4, 8, 2);
+        let mut cfg = TrainConfig::new(spec, 6, 3);
+        cfg.batch = 2;
+        cfg.segment_frames = 8;
+        let mut straight = Trainer::new(cfg.clone(), &eps);
+        let a: Vec<f32> = (0..6).map(|_| straight.step(&eps).total).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let mut first = Trainer::new(cfg.clone(), &eps);
+        (0..3).for_each(|_| {
+            first.step(&eps);
+        });
+        first.save_checkpoint(dir.path()).unwrap();
+        drop(first);
+        let mut resumed = Trainer::resume(cfg.clone(), &eps, dir.path()).unwrap();
+        assert_eq!(resumed.step, 3);
+        let b: Vec<f32> = (0..3).map(|_| resumed.step(&eps).total).collect();
+        assert_eq!(
+            &a[3..],
+            &b[..],
+            "resumed losses must equal the uninterrupted run's"
+        );
+        let mut other = cfg;
+        other.lr *= 2.0;
+        let e = Trainer::resume(other, &eps, dir.path())
+            .err()
+            .expect("config mismatch refused");
+        assert!(
+            e.to_string().contains("different training configuration"),
+            "{e}"
         );
     }
 }

@@ -1,0 +1,321 @@
+//! `dynamind-train fit`.
+
+use anyhow::{Context, bail};
+use burn::tensor::Device;
+use clap::{Args, ValueEnum};
+use dynamind_firmware_config::model::{Variant, Weighting};
+use dynamind_trainer::data::{Episode, embed_instruction, load_dataset};
+use dynamind_trainer::files::{
+    CONFIG_FILE, GOLDEN_FILE, GoldenEpisode, MODEL_FILE, SPEC_FILE, load_model, save_model,
+    write_golden, write_json,
+};
+use dynamind_trainer::infer::Stepper;
+use dynamind_trainer::losses::SeqReduce;
+use dynamind_trainer::model::default_spec;
+use dynamind_trainer::train::{CHECKPOINT_DIR, CSV_HEADER, LogRow, TrainConfig, Trainer};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Loss log file name inside a run directory.
+pub const CSV_FILE: &str = "losses.csv";
+/// Loss plot file name inside a run directory.
+pub const PNG_FILE: &str = "losses.png";
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum VariantArg {
+    Dynamind,
+    Bc,
+    LanguageGoal,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum WeightingArg {
+    Learned,
+    Equal,
+    Random,
+    RandomFrame,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ReduceArg {
+    MeanCosine,
+    CosineOfMean,
+}
+
+/// Flags of `fit`.
+#[derive(Args, Debug)]
+pub struct FitArgs {
+    /// Demonstration data set directory (written by `dynamind-sim record`).
+    #[arg(long)]
+    data: PathBuf,
+    /// Run directory to create (or to continue with --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// Seed of initialisation and sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A full training configuration (JSON, as written to config.json) to start from; the other
+    /// flags below still override it when given.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Model family: the method or a baseline.
+    #[arg(long, value_enum)]
+    variant: Option<VariantArg>,
+    /// Frame weighting inside windows (ablation).
+    #[arg(long, value_enum)]
+    weighting: Option<WeightingArg>,
+    /// Frames per window C.
+    #[arg(long)]
+    window: Option<u16>,
+    /// Segments per batch.
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Frames per training segment (multiple of C, at most C·K).
+    #[arg(long)]
+    segment_frames: Option<usize>,
+    /// Peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Detach the dynamics before the reasoner (paper §3.1) instead of end-to-end (appendix C.1).
+    #[arg(long)]
+    detach_dynamics: bool,
+    /// How D(H, q) reduces a window sequence.
+    #[arg(long, value_enum)]
+    seq_reduce: Option<ReduceArg>,
+    /// Steps over which the hybrid ground-truth-goal probability decays to its end value.
+    #[arg(long)]
+    hybrid_decay_steps: Option<usize>,
+    /// Use at most this many episodes of the data set.
+    #[arg(long)]
+    max_episodes: Option<usize>,
+    /// Continue from OUT/checkpoint (same configuration; only --steps may change).
+    #[arg(long)]
+    resume: bool,
+}
+
+fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
+    let mut cfg = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let mut c: TrainConfig = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a training configuration", p.display()))?;
+            c.steps = a.steps;
+            c.seed = a.seed;
+            c
+        }
+        None => TrainConfig::new(default_spec(), a.steps, a.seed),
+    };
+    if let Some(v) = a.variant {
+        cfg.spec.variant = match v {
+            VariantArg::Dynamind => Variant::Dynamind,
+            VariantArg::Bc => Variant::Bc,
+            VariantArg::LanguageGoal => Variant::LanguageGoal,
+        };
+    }
+    if let Some(w) = a.weighting {
+        cfg.spec.weighting = match w {
+            WeightingArg::Learned => Weighting::Learned,
+            WeightingArg::Equal => Weighting::Equal,
+            WeightingArg::Random => Weighting::Random,
+            WeightingArg::RandomFrame => Weighting::RandomFrame,
+        };
+    }
+    if let Some(c) = a.window {
+        cfg.spec.window = c;
+        // Keep the reasoner's horizon at 64 frames and the segment at 32 frames (or one window).
+        cfg.spec.max_windows = (64 / c.max(1)).clamp(1, 64);
+        cfg.segment_frames = usize::from(c) * (32 / usize::from(c.max(1))).max(1);
+    }
+    if let Some(b) = a.batch {
+        cfg.batch = b;
+    }
+    if let Some(t) = a.segment_frames {
+        cfg.segment_frames = t;
+    }
+    if let Some(lr) = a.lr {
+        cfg.lr = lr;
+    }
+    if a.detach_dynamics {
+        cfg.detach_dynamics = true;
+    }
+    if let Some(r) = a.seq_reduce {
+        cfg.seq_reduce = match r {
+            ReduceArg::MeanCosine => SeqReduce::MeanCosine,
+            ReduceArg::CosineOfMean => SeqReduce::CosineOfMean,
+        };
+    }
+    if a.config.is_none() {
+        cfg.hybrid.decay_steps = a.steps / 2;
+        cfg.warmup_steps = 50.min(a.steps / 10);
+    }
+    if let Some(n) = a.hybrid_decay_steps {
+        cfg.hybrid.decay_steps = n;
+    }
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("training configuration: {e}"))?;
+    Ok(cfg)
+}
+
+/// Run `fit`.
+pub fn fit(a: FitArgs) -> anyhow::Result<()> {
+    let cfg = build_config(&a)?;
+    let mut episodes = load_dataset(&a.data, &cfg.spec)?;
+    if let Some(n) = a.max_episodes {
+        episodes.truncate(n.max(1));
+    }
+    let frames: usize = episodes.iter().map(|e| e.steps).sum();
+    eprintln!(
+        "data: {} episodes, {frames} frames from {}; model {:?}/{:?}, D={}, C={}, K={}, L={}",
+        episodes.len(),
+        a.data.display(),
+        cfg.spec.variant,
+        cfg.spec.weighting,
+        cfg.spec.embed_dim,
+        cfg.spec.window,
+        cfg.spec.max_windows,
+        cfg.spec.context
+    );
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let ckpt = a.out.join(CHECKPOINT_DIR);
+    let csv_path = a.out.join(CSV_FILE);
+    let (mut trainer, mut rows) = if a.resume {
+        let tr = Trainer::resume(cfg.clone(), &episodes, &ckpt)?;
+        let rows = read_log(&csv_path)?
+            .into_iter()
+            .filter(|r| r.step < tr.step)
+            .collect();
+        (tr, rows)
+    } else {
+        if ckpt.exists() || csv_path.exists() {
+            bail!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                a.out.display()
+            );
+        }
+        (Trainer::new(cfg.clone(), &episodes), Vec::new())
+    };
+    write_json(&a.out.join(CONFIG_FILE), &cfg)?;
+    write_json(&a.out.join(SPEC_FILE), &cfg.spec)?;
+    // Rewrite the log so a resumed run has exactly one row per step.
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&csv_path)
+            .with_context(|| format!("creating {}", csv_path.display()))?,
+    );
+    writeln!(csv, "{CSV_HEADER}")?;
+    for r in &rows {
+        writeln!(csv, "{}", r.csv())?;
+    }
+    let t0 = std::time::Instant::now();
+    let start = trainer.step;
+    while trainer.step < cfg.steps {
+        let row = trainer.step(&episodes);
+        if !row.total.is_finite() {
+            bail!(
+                "step {}: the loss is not finite ({}); lower --lr",
+                row.step,
+                row.total
+            );
+        }
+        writeln!(csv, "{}", row.csv())?;
+        progress(&row, cfg.steps, start, t0);
+        rows.push(row);
+        if cfg.checkpoint_every > 0 && trainer.step % cfg.checkpoint_every == 0 {
+            csv.flush()?;
+            trainer.save_checkpoint(&ckpt)?;
+        }
+    }
+    csv.flush()?;
+    eprintln!();
+    trainer.save_checkpoint(&ckpt)?;
+    let model_path = a.out.join(MODEL_FILE);
+    save_model(trainer.model(), &model_path)?;
+    dynamind_trainer::plot::write_png(&rows, &a.out.join(PNG_FILE))
+        .context("writing the loss plot")?;
+    write_golden_file(&a.out, &cfg, &episodes)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let trained = cfg.steps - start;
+    eprintln!(
+        "done: {trained} steps in {secs:.0} s ({:.1} frames/s) → {}",
+        (trained * cfg.batch * cfg.segment_frames) as f64 / secs.max(1e-9),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn read_log(path: &Path) -> anyhow::Result<Vec<LogRow>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .skip(1)
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            LogRow::parse(l)
+                .with_context(|| format!("{}: line {}: not a loss row", path.display(), i + 1))
+        })
+        .collect()
+}
+
+fn progress(r: &LogRow, steps: usize, start: usize, t0: std::time::Instant) {
+    let done = r.step + 1;
+    let width = 30;
+    let fill = done * width / steps.max(1);
+    let el = t0.elapsed().as_secs_f64();
+    let eta = el / (done - start).max(1) as f64 * (steps - done) as f64;
+    eprint!(
+        "\r[{}{}] {done}/{steps} loss {:.4} (act {:.4}+{:.4} dyn {:.4} cons {:.3} sal {:.3}) {:.0} frames/s eta {:.0}s ",
+        "#".repeat(fill),
+        ".".repeat(width - fill),
+        r.total,
+        r.action_mse,
+        r.action_bce,
+        r.dynamics,
+        r.consistency,
+        r.saliency,
+        r.frames_per_s,
+        eta
+    );
+}
+
+/// The golden file: step-by-step inference with the weights as saved, on the camera frames of two
+/// demonstrations (at most 40 and 72 ticks, so the frame ring wraps and the dynamics ring can).
+fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> anyhow::Result<()> {
+    let device = Device::flex();
+    let model = load_model(&cfg.spec, &out.join(MODEL_FILE), &device)?;
+    let d = usize::from(cfg.spec.embed_dim);
+    let px = 3 * usize::from(cfg.spec.image_height) * usize::from(cfg.spec.image_width);
+    // The second is the longest demonstration of another family, so the rings wrap if they can.
+    let second = (0..episodes.len())
+        .filter(|&i| episodes.len() == 1 || (i != 0 && episodes[i].family != episodes[0].family))
+        .max_by_key(|&i| episodes[i].steps)
+        .unwrap_or(episodes.len() - 1);
+    let mut golden = Vec::new();
+    for (ei, want) in [(0usize, 40usize), (second, 72)] {
+        let ep = &episodes[ei];
+        let ticks = want.min(ep.steps);
+        let q = embed_instruction(&ep.instruction, d);
+        let mut st = Stepper::new(
+            &model,
+            &cfg.spec,
+            std::slice::from_ref(&q),
+            &device,
+            cfg.seed,
+        );
+        let recs = (0..ticks)
+            .map(|t| st.step(&ep.frames[t * px..(t + 1) * px]).remove(0))
+            .collect();
+        golden.push(GoldenEpisode {
+            instruction: ep.instruction.clone(),
+            ticks: recs,
+        });
+    }
+    write_golden(&out.join(GOLDEN_FILE), &cfg.spec, &golden)?;
+    Ok(())
+}

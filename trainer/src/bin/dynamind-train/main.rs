@@ -1,0 +1,42 @@
+//! `dynamind-train`: train a DynaMind policy on sim demonstrations (`fit`) and evaluate it closed
+//! loop in the sim (`eval`).
+
+mod eval_cmd;
+mod fit;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Train and evaluate DynaMind policies.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Train a model on a demonstration data set and write a run directory.
+    Fit(fit::FitArgs),
+    /// Run closed-loop episodes in the sim with a trained run and report success per family.
+    Eval(eval_cmd::EvalArgs),
+}
+
+fn run() -> anyhow::Result<ExitCode> {
+    match Cli::parse().cmd {
+        Cmd::Fit(a) => fit::fit(a)?,
+        Cmd::Eval(a) => eval_cmd::eval(a)?,
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

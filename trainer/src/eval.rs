@@ -1,0 +1,218 @@
+//! Closed-loop evaluation in the sim: every episode runs the same step-by-step inference the
+//! runtime does ([`crate::infer::Stepper`]), the action goes to [`dynamind_sim::env::Env`], and
+//! success and subtask counts are tallied per task family.
+
+use crate::data::embed_instruction;
+use crate::infer::{Stepper, to_command};
+use crate::model::DynaMind;
+use burn::tensor::Device;
+use dynamind_firmware_config::model::ModelSpec;
+use dynamind_sim::camera::Camera;
+use dynamind_sim::env::Env;
+use dynamind_sim::rng::{Rng as SimRng, derive_seed};
+use dynamind_sim::tasks::{HELD_OUT_FROM, PHRASINGS, Task, TaskFamily};
+use serde::{Deserialize, Serialize};
+
+/// Results of one task family.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FamilyResult {
+    /// Family name.
+    pub family: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes whose task was accomplished.
+    pub successes: usize,
+    /// `successes / episodes`.
+    pub success_rate: f32,
+    /// Subtasks completed over all episodes.
+    pub subtasks_done: usize,
+    /// Subtasks asked for over all episodes.
+    pub subtasks_total: usize,
+    /// Mean ticks per episode.
+    pub mean_steps: f32,
+}
+
+/// A whole evaluation (written as `eval.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Run directory evaluated.
+    pub run: String,
+    /// Base seed.
+    pub seed: u64,
+    /// Episodes per family.
+    pub episodes_per_family: usize,
+    /// Whether instructions used the held-out phrasings.
+    pub held_out_phrasings: bool,
+    /// Per-family results.
+    pub families: Vec<FamilyResult>,
+}
+
+/// Which episodes an evaluation runs.
+#[derive(Debug, Clone)]
+pub struct EvalPlan {
+    /// Task families.
+    pub families: Vec<TaskFamily>,
+    /// Episodes per family.
+    pub episodes: usize,
+    /// Base seed.
+    pub seed: u64,
+    /// Use the held-out phrasings.
+    pub held_out: bool,
+}
+
+/// Run the plan's closed-loop episodes. Episode `i` of family `f` is laid out from
+/// `derive_seed(seed, 1000·f + i)`, so two models are compared on identical worlds.
+pub fn evaluate(
+    model: &DynaMind,
+    spec: &ModelSpec,
+    plan: &EvalPlan,
+    device: &Device,
+    mut progress: impl FnMut(&str, usize, usize),
+) -> Result<Vec<FamilyResult>, String> {
+    let (episodes, seed, held_out) = (plan.episodes, plan.seed, plan.held_out);
+    let cfg = dynamind_sim::default_config();
+    if dynamind_sim::action_dim(&cfg) != spec.action_dim() {
+        return Err(format!(
+            "the model acts on {} joints but the sim arm has {}",
+            spec.joints,
+            cfg.arm.joints.len()
+        ));
+    }
+    let (h, w) = (
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    let camera = Camera::new(h, w);
+    let px = 3 * h * w;
+    let d = usize::from(spec.embed_dim);
+    let mut out = Vec::new();
+    for &fam in &plan.families {
+        let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap_or(0) as u64;
+        let mut envs = Vec::with_capacity(episodes);
+        let mut qs = Vec::with_capacity(episodes);
+        let mut subtasks_total = 0;
+        for i in 0..episodes {
+            let s = derive_seed(seed, 1000 * fi + i as u64);
+            let mut rng = SimRng::new(s);
+            let task = Task::sample(fam, &mut rng);
+            let p = if held_out {
+                HELD_OUT_FROM + rng.below(PHRASINGS - HELD_OUT_FROM)
+            } else {
+                rng.below(HELD_OUT_FROM)
+            };
+            qs.push(embed_instruction(&task.instruction(p), d));
+            subtasks_total += task.subtasks.len();
+            envs.push(Env::new(&cfg, &task, s, camera));
+        }
+        let mut stepper = Stepper::new(model, spec, &qs, device, seed ^ fi);
+        let mut images = vec![0u8; episodes * px];
+        let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
+        for tick in 0..max {
+            if envs.iter().all(Env::done) {
+                break;
+            }
+            for (i, env) in envs.iter().enumerate() {
+                // Finished episodes keep their last image; their rows are computed and ignored.
+                if !env.done() {
+                    env.observe(&mut images[i * px..(i + 1) * px]);
+                }
+            }
+            let recs = stepper.step(&images);
+            for (env, rec) in envs.iter_mut().zip(&recs) {
+                if !env.done() {
+                    env.step(&to_command(&rec.action))
+                        .map_err(|e| e.to_string())?;
+                }
+            }
+            progress(fam.name(), tick, max);
+        }
+        let successes = envs.iter().filter(|e| e.success()).count();
+        out.push(FamilyResult {
+            family: fam.name().to_string(),
+            episodes,
+            successes,
+            success_rate: successes as f32 / episodes.max(1) as f32,
+            subtasks_done: envs.iter().map(Env::subtasks_done).sum(),
+            subtasks_total,
+            mean_steps: envs.iter().map(Env::steps).sum::<usize>() as f32 / episodes.max(1) as f32,
+        });
+    }
+    Ok(out)
+}
+
+/// The Markdown table of a report.
+pub fn markdown(r: &EvalReport) -> String {
+    let mut s = format!(
+        "# Closed-loop evaluation of `{}`\n\n{} episodes per family, seed {}, {} phrasings.\n\n\
+         | family | success | subtasks done | mean ticks |\n|---|---|---|---|\n",
+        r.run,
+        r.episodes_per_family,
+        r.seed,
+        if r.held_out_phrasings {
+            "held-out"
+        } else {
+            "training"
+        }
+    );
+    for f in &r.families {
+        s += &format!(
+            "| {} | {}/{} ({:.0} %) | {}/{} | {:.1} |\n",
+            f.family,
+            f.successes,
+            f.episodes,
+            100.0 * f.success_rate,
+            f.subtasks_done,
+            f.subtasks_total,
+            f.mean_steps
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{default_spec, tiny_spec};
+
+    #[test]
+    fn closed_loop_runs_and_counts() {
+        // A small untrained model on the sim's 3-joint arm: the loop must run to the step budget
+        // and report consistent counts (an untrained policy essentially never succeeds).
+        let mut spec = tiny_spec();
+        spec.joints = 3;
+        let dev = Device::flex();
+        let model = DynaMind::new(&spec, &dev, 1);
+        let plan = EvalPlan {
+            families: vec![TaskFamily::Reach],
+            episodes: 2,
+            seed: 5,
+            held_out: false,
+        };
+        let mut ticks = 0;
+        let r = evaluate(&model, &spec, &plan, &dev, |_, _, _| ticks += 1).unwrap();
+        assert_eq!(r.len(), 1);
+        assert_eq!(
+            (r[0].family.as_str(), r[0].episodes, r[0].subtasks_total),
+            ("reach", 2, 2)
+        );
+        assert!(r[0].successes <= 2 && r[0].subtasks_done <= 2);
+        assert!(ticks > 0 && r[0].mean_steps > 0.0);
+        let md = markdown(&EvalReport {
+            run: "x".into(),
+            seed: 5,
+            episodes_per_family: 2,
+            held_out_phrasings: false,
+            families: r,
+        });
+        assert!(md.contains("| reach |"), "{md}");
+        // A model for another arm is refused, not run.
+        let mut two = default_spec();
+        two.joints = 2;
+        let m2 = DynaMind::new(&two, &dev, 1);
+        assert!(
+            evaluate(&m2, &two, &plan, &dev, |_, _, _| {})
+                .unwrap_err()
+                .contains("joints")
+        );
+    }
+}
