@@ -9,8 +9,12 @@
 //!
 //! Episodes: for each task family `f` (in `TaskFamily::ALL` order) and episode `e`, stream
 //! `i = f · 1000 + e` gives `s = derive_seed(seed, i)`; the task is `Task::sample(family, Rng(s))`,
-//! the world seed is `s`, the instruction phrasing is `e % HELD_OUT_FROM` (seen phrasings), and the
-//! episode lasts at most `env::max_steps(task)` ticks or until success — the sim `Env`'s budget.
+//! the world seed is `s`, the instruction phrasing is the same rng's next `below(HELD_OUT_FROM)` (a
+//! seen phrasing), and the episode lasts at most `env::max_steps(task)` ticks or until success.
+//! This is exactly the layout of the trainer's `dynamind-train eval` (trainer/src/eval.rs), so
+//! `dynamind demo --seed S --episodes N` and `dynamind-train eval --seed S --episodes N` run the
+//! same worlds and instructions; they differ only in the path an action takes (here: int8 bundle →
+//! safety filter → CAN → firmware; there: burn model → `Env::step`).
 
 use crate::can::recorder::Recorder;
 use crate::can::virtual_bus::{Endpoint, VirtualBus};
@@ -61,7 +65,7 @@ pub struct EpisodeResult {
 pub struct DemoReport {
     /// Every episode.
     pub episodes: Vec<EpisodeResult>,
-    /// Tick work time (µs) of every tick: bus in → engine → safety → frames out.
+    /// Wall time (µs) of every tick: bus in → frame → engine → safety → frames out.
     pub tick_us: Vec<u32>,
     /// Engine time per tick (frame + reason + act, µs).
     pub engine_us: Vec<u32>,
@@ -151,8 +155,10 @@ pub fn episodes(opts: &DemoOptions) -> Vec<(TaskFamily, Task, u64, usize)> {
         let fi = TaskFamily::ALL.iter().position(|x| *x == f).unwrap_or(0) as u64;
         for e in 0..opts.episodes_per_task {
             let s = derive_seed(opts.seed, fi * 1000 + e as u64);
-            let task = Task::sample(f, &mut Rng::new(s));
-            out.push((f, task, s, e % HELD_OUT_FROM));
+            let mut rng = Rng::new(s);
+            let task = Task::sample(f, &mut rng);
+            let phrasing = rng.below(HELD_OUT_FROM);
+            out.push((f, task, s, phrasing));
         }
     }
     out
@@ -221,10 +227,12 @@ pub fn run(
                 camera.render(&world, buf);
                 Ok(())
             })?;
+            // Deadlines run on simulated time (reproducible episodes); latency is wall time.
+            let wall = std::time::Instant::now();
             let rep = lp.tick(t, &mut clk, &mut reader);
             report
                 .tick_us
-                .push(u32::try_from(rep.work_us).unwrap_or(u32::MAX));
+                .push(u32::try_from(wall.elapsed().as_micros()).unwrap_or(u32::MAX));
             if let (Some(info), Some(_)) =
                 (crate::control::Policy::info(lp.policy_mut()), rep.verdict)
             {

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Reproduce the demo bundles the runtime commits: runtime/bundles/demo-int8 (what `dynamind demo`
+# runs) and runtime/bundles/demo-fp32, from the project's own pipeline:
+#   sim record → train (scripts/make-demo-model.sh, unless RUN already holds a trained model)
+#   → export (dynamind-export: int8 calibrated on the data set's frames, and fp32),
+# each export checked against the run's golden file before anything is written.
+#
+#   scripts/make-demo-bundle.sh [DATA_DIR] [RUN_DIR]
+#
+# Then: cargo run --release -p dynamind-runtime --bin dynamind -- demo
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=${1:-data/demo}
+RUN=${2:-runs/demo}
+
+if [ ! -f "$RUN/model.safetensors" ]; then
+  scripts/make-demo-model.sh "$DATA" "$RUN"
+fi
+if [ ! -f "$DATA/index.json" ]; then
+  # The data set is not committed; record it again (same seed, same bytes) for int8 calibration.
+  cargo build -p dynamind-sim --bins
+  target/debug/dynamind-sim record --tasks reach,pick_place_bin,pick_place_zone,push \
+    --episodes 400 --seed 1 --out "$DATA"
+fi
+
+cargo build -p dynamind-exporter --bin dynamind-export
+nice -n 10 target/debug/dynamind-export --run "$RUN" --out runtime/bundles/demo-int8 \
+  --precision int8 --calibration "$DATA"
+nice -n 10 target/debug/dynamind-export --run "$RUN" --out runtime/bundles/demo-fp32 \
+  --precision fp32
+du -sh runtime/bundles/demo-int8 runtime/bundles/demo-fp32
