@@ -69,17 +69,14 @@ fn pump(
             );
             next_beat += Duration::from_millis(50);
         }
-        match sock.read_frame_timeout(Duration::from_millis(5)) {
-            Ok(CanFrame::Data(f)) => {
-                let id = match f.id() {
-                    Id::Standard(s) => u32::from(s.as_raw()),
-                    Id::Extended(e) => e.as_raw(),
-                };
-                if let Ok(m) = Message::decode(cfg, id, false, f.data()) {
-                    seen.push(m);
-                }
+        if let Ok(CanFrame::Data(f)) = sock.read_frame_timeout(Duration::from_millis(5)) {
+            let id = match f.id() {
+                Id::Standard(s) => u32::from(s.as_raw()),
+                Id::Extended(e) => e.as_raw(),
+            };
+            if let Ok(m) = Message::decode(cfg, id, false, f.data()) {
+                seen.push(m);
             }
-            _ => {}
         }
     }
 }
