@@ -83,6 +83,9 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Measure the engine on recorded sim frames: tick latency percentiles, jitter, start-up,
+    /// peak RSS, allocations per tick; with --ort-lib also the ONNX Runtime peer and the ratios.
+    Bench(dynamind_runtime::bench::BenchArgs),
     /// Read a candump -L log, decode it with the protocol, and optionally send it again.
     Replay {
         /// The candump log.
@@ -136,6 +139,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         } => run_cmd(&config, frames, ticks, candump, trace),
         Command::Check { config } => check_cmd(&config),
         Command::Replay { file, config, send } => replay_cmd(&file, config.as_deref(), send),
+        Command::Bench(args) => dynamind_runtime::bench::run_cli(&args),
     }
 }
 

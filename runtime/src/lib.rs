@@ -4,9 +4,12 @@
 #![warn(missing_docs)]
 
 pub mod alloc_probe;
+pub mod bench;
 pub mod can;
 pub mod control;
 pub mod demo;
 pub mod engine;
 pub mod frames;
+#[cfg(feature = "ort-peer")]
+pub mod peer;
 pub mod safety;

@@ -3,6 +3,10 @@
 
 mod cli;
 
+/// Counts heap allocations for `dynamind bench` (own vs tract's); forwards to the system allocator.
+#[global_allocator]
+static ALLOC: dynamind_runtime::bench::CountingAlloc = dynamind_runtime::bench::CountingAlloc;
+
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
