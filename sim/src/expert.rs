@@ -52,6 +52,7 @@ pub struct Expert {
     subtask: usize,
     phase: Phase,
     last: Vec<f32>,
+    current: Vec<f32>,
     scratch: Vec<f32>,
 }
 
@@ -76,6 +77,7 @@ impl Expert {
             subtask: usize::MAX,
             phase: Phase::Start,
             last: Vec::new(),
+            current: Vec::new(),
             scratch: Vec::new(),
         }
     }
@@ -93,6 +95,7 @@ impl Expert {
         if self.last.len() != n {
             self.last = world.joint_positions().to_vec();
             self.scratch = vec![0.0; n];
+            self.current = vec![0.0; n];
         }
         let k = world.subtasks_done();
         if k >= self.task.subtasks.len() {
@@ -120,8 +123,11 @@ impl Expert {
                 let l = (d[0] * d[0] + d[1] * d[1]).sqrt();
                 let s = if l > speed { speed / l } else { 1.0 };
                 let wp = [ee[0] + d[0] * s, ee[1] + d[1] * s];
-                let current = self.last.clone();
-                if world.geometry().ik(wp, &current, limits, &mut self.scratch) {
+                self.current.copy_from_slice(&self.last);
+                if world
+                    .geometry()
+                    .ik(wp, &self.current, limits, &mut self.scratch)
+                {
                     for (i, q) in self.scratch.iter().enumerate() {
                         let m = 0.95 * max_step[i];
                         self.last[i] += (q - self.last[i]).clamp(-m, m);
@@ -131,11 +137,14 @@ impl Expert {
             Move::Transit => {
                 // Free moves: a comfortable goal posture, reached along a straight joint-space line
                 // (Cartesian lines can fold the elbow into its limit near the base).
-                let current = self.last.clone();
-                if world
-                    .geometry()
-                    .ik_weighted(goal, &current, limits, 0.05, &mut self.scratch)
-                {
+                self.current.copy_from_slice(&self.last);
+                if world.geometry().ik_weighted(
+                    goal,
+                    &self.current,
+                    limits,
+                    0.05,
+                    &mut self.scratch,
+                ) {
                     let mut scale = 1.0f32;
                     for (i, q) in self.scratch.iter().enumerate() {
                         let m = self.joint_speed * max_step[i];

@@ -311,12 +311,11 @@ impl Firmware {
             self.gripper_target_mm = None;
         } else {
             self.held = false;
-            let q = world.joint_positions().to_vec();
             #[allow(clippy::needless_range_loop)] // four parallel per-joint arrays
             for i in 0..self.targets_rad.len() {
                 if self.targets_rad[i].is_nan() || !self.joint_enabled[i] {
                     // No command since the hold, or disabled: hold this joint where it is.
-                    self.targets_rad[i] = q[i];
+                    self.targets_rad[i] = world.joint_positions()[i];
                     self.velocity_rad_s[i] = self.cfg.arm.joints[i].max_velocity_rad_s;
                 }
                 world.set_joint_target(i, self.targets_rad[i], Some(self.velocity_rad_s[i]));

@@ -73,6 +73,8 @@ struct Joints {
     max_velocity: Vec<f32>,
     velocity_cmd: Vec<f32>,
     max_step: Vec<f32>,
+    /// Positions at the start of the current step (preallocated for the velocity estimate).
+    q_prev: Vec<f32>,
 }
 
 /// The whole simulated scene.
@@ -145,6 +147,7 @@ impl World {
                 .map(|j| j.max_velocity_rad_s)
                 .collect(),
             max_step: cfg.arm.joints.iter().map(|j| j.max_step_rad).collect(),
+            q_prev: vec![0.0; n],
         };
         let g = &cfg.arm.gripper;
         let range = (g.min_opening_mm, g.max_opening_mm);
@@ -358,12 +361,13 @@ impl World {
         }
         let n_sub = ((dt_s * SUBSTEPS_PER_S).ceil() as usize).clamp(1, 1000);
         let h = dt_s / n_sub as f32;
-        let q_before: Vec<f32> = self.joints.q.clone();
+        self.joints.q_prev.copy_from_slice(&self.joints.q);
         for _ in 0..n_sub {
             self.substep(h);
         }
-        for (i, v) in self.joints.velocity.iter_mut().enumerate() {
-            *v = (self.joints.q[i] - q_before[i]) / dt_s;
+        let j = &mut self.joints;
+        for ((v, q), q0) in j.velocity.iter_mut().zip(&j.q).zip(&j.q_prev) {
+            *v = (q - q0) / dt_s;
         }
         self.time_s += f64::from(dt_s);
         self.update_subtasks();
