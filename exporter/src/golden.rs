@@ -152,6 +152,10 @@ pub fn load(path: &Path, spec: &ModelSpec) -> Result<Golden, ExportError> {
         let list = cases.entry(role).or_default();
         for e in 0..episodes {
             let (n, first) = r.rows(&key(e, role, &ins[0].name), &ins[0], None)?;
+            if n == 0 {
+                // An episode without calls to this graph (e.g. zero ticks) has nothing to check.
+                continue;
+            }
             let mut cols = vec![split(&first, n)];
             for info in ins[1..].iter() {
                 cols.push(split(
