@@ -791,4 +791,62 @@ mod tests {
         assert_eq!(fb, 100);
         assert_eq!(r.fw.stats().faults_emitted, 0);
     }
+
+    #[test]
+    fn the_expert_solves_a_task_through_can_frames_alone() {
+        // Controller side: expert actions encoded as protocol frames; arm side: this firmware.
+        let cfg = crate::default_config();
+        let task = Task::from_id("pick_place_zone/green/right+push/red/left").unwrap();
+        let mut world = World::new(&cfg, &task, 21);
+        let mut expert = crate::expert::Expert::new(&task, 21);
+        let mut fw = Firmware::new(&cfg);
+        let mut fb_seen = 0;
+        let g = &cfg.arm.gripper;
+        for t in 0..crate::env::max_steps(&task) as u64 {
+            let now_us = t * 50_000;
+            let a = expert.act(&world);
+            let mut frames = vec![Message::ControllerHeartbeat(HeartbeatRepr {
+                sequence: t as u8,
+                state: NodeState::Running,
+            })];
+            for (i, j) in cfg.arm.joints.iter().enumerate() {
+                let repr = JointCommandRepr {
+                    position_lsb: j.rad_to_lsb(a[i]),
+                    max_velocity_mrad_s: 0,
+                    sequence: t as u8,
+                    enable: true,
+                };
+                frames.push(Message::JointCommand {
+                    joint: i as u8,
+                    repr,
+                });
+            }
+            let mm = if a[3] > 0.5 {
+                g.min_opening_mm
+            } else {
+                g.max_opening_mm
+            };
+            frames.push(Message::GripperCommand(GripperCommandRepr {
+                opening_um: protocol::mm_to_um(mm),
+                effort_cn: 2000,
+                sequence: t as u8,
+                enable: true,
+            }));
+            for m in frames {
+                let mut buf = [0u8; MAX_PAYLOAD];
+                let (id, len) = m.encode(&cfg, &mut buf).unwrap();
+                fw.handle_frame(id, false, &buf[..len], now_us);
+            }
+            fw.tick(now_us + 50_000, &mut world, &mut |id, _| {
+                fb_seen += usize::from(id == 0x181)
+            });
+            if world.success() {
+                break;
+            }
+        }
+        assert!(world.success(), "{} of 2 subtasks", world.subtasks_done());
+        assert_eq!(fw.stats().refused_commands, 0);
+        assert_eq!(fw.stats().clamped_commands, 0);
+        assert!(fb_seen > 20);
+    }
 }
