@@ -90,6 +90,14 @@ pub struct TrainConfig {
     pub hybrid: Hybrid,
     /// Steps between checkpoints (0 = only at the end).
     pub checkpoint_every: usize,
+    /// Probability that a trained tick sees an all-zero action history. Against the "copycat"
+    /// failure of behaviour cloning with action inputs: with clean history the actor learns to
+    /// extrapolate its own previous targets and ignores the images, which fails closed loop.
+    #[serde(default)]
+    pub action_dropout: f32,
+    /// Standard deviation (rad) of Gaussian noise on the joint targets of the action history.
+    #[serde(default)]
+    pub action_noise_rad: f32,
 }
 
 impl TrainConfig {
@@ -122,6 +130,8 @@ impl TrainConfig {
                 decay_steps: steps / 2,
             },
             checkpoint_every: 200,
+            action_dropout: 0.5,
+            action_noise_rad: 0.1,
         }
     }
 
@@ -150,6 +160,7 @@ impl TrainConfig {
             ("start_prob", self.start_prob),
             ("hybrid.start_prob", self.hybrid.start_prob),
             ("hybrid.end_prob", self.hybrid.end_prob),
+            ("action_dropout", self.action_dropout),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("{name} = {p}: must be in [0, 1]"));
@@ -302,13 +313,19 @@ pub fn batch_losses(
     for (r, &(bi, tau)) in ticks.iter().enumerate() {
         let nf = (tau + 1).min(l);
         let st = tau + 1 - nf;
+        let keep_history = rng.uniform() >= cfg.action_dropout;
         for slot in 0..l {
             // Slots past the newest frame are never seen (causal); any frame will do.
             frame_idx.push(bi * t + (st + slot).min(tau));
-            if slot + 1 < nf {
+            if keep_history && slot + 1 < nf {
                 let src = (bi * t + st + slot) * a;
-                act_in[(r * l + slot) * a..(r * l + slot + 1) * a]
-                    .copy_from_slice(&batch.actions[src..src + a]);
+                let dst = &mut act_in[(r * l + slot) * a..(r * l + slot + 1) * a];
+                dst.copy_from_slice(&batch.actions[src..src + a]);
+                if cfg.action_noise_rad > 0.0 {
+                    for v in &mut dst[..a - 1] {
+                        *v += cfg.action_noise_rad * rng.normal();
+                    }
+                }
             }
         }
         target.extend_from_slice(&batch.actions[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
