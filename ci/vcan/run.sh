@@ -35,9 +35,10 @@ while [ $# -gt 0 ]; do
   case $1 in
     --arch) ARCH=$2; shift 2 ;;
     --tests) TESTS+=("$2"); shift 2 ;;
-    --bin) BINS+=("$2"); shift 2 ;;
-    --data) DATAS+=("$2"); shift 2 ;;
-    --guest) GUEST=$2; shift 2 ;;
+    # Absolute now: the harness works in the cache directory later.
+    --bin) BINS+=("$(realpath -m "$2")"); shift 2 ;;
+    --data) DATAS+=("$(realpath -m "$2")"); shift 2 ;;
+    --guest) GUEST=$(realpath -m "$2"); shift 2 ;;
     --timeout) TIMEOUT=$2; shift 2 ;;
     --modules) MODULES=$2; shift 2 ;;
     --work) W=$2; shift 2 ;;
