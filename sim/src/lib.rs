@@ -13,7 +13,7 @@
 //!   (channel-first, exactly what the model sees), no allocation per frame.
 //! * [`expert`]: [`expert::Expert`], the scripted demonstrator (inverse kinematics + a phase machine
 //!   with per-episode variation) that solves every family.
-//! * [`env`]: [`env::Env`], the closed-loop evaluation loop for the trainer.
+//! * [`env`](mod@env): [`env::Env`], the closed-loop evaluation loop for the trainer.
 //! * [`dataset`]: the on-disk demonstration format (docs/CONTRACTS.md §1): writer and streaming
 //!   reader.
 //! * [`firmware`]: [`firmware::Firmware`], the in-process arm firmware stand-in speaking the native
