@@ -9,6 +9,15 @@
 //! a temporary directory next to the destination and renamed into place, so a failed or
 //! interrupted export never leaves a partial bundle.
 //!
+//! Graphs: `frame` (u8 image → embedding, score), `reason` (dynamind variant only) and `act`.
+//! The instruction encoder (`hash_v1`) has no weights, so it gets no graph: the runtime computes
+//! it with `dynamind_firmware_config::instruction::encode`. A killed export can leave a hidden
+//! `.NAME.tmp-PID` directory beside the destination, never a partial `NAME`.
+//!
+//! Two independent checks back the graphs: [`reference`] (plain Rust) reproduces the trainer's
+//! own golden within 1e-4 (`tests/trained.rs`), and ONNX Runtime 1.32 runs every fp32 and int8
+//! graph to the same errors as tract (`scripts/ort_check.py`; tiny trained fp32 ≤ 1.9e-6).
+//!
 //! # Int8: forms per layer, and why
 //!
 //! tract 0.23.10 runs int8 only through QOperator ops; QDQ pairs around Conv/MatMul are folded
@@ -53,6 +62,20 @@
 //! criterion (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, same machine,
 //! heavier load): frame 1.12 ms fp32 / 2.17 ms int8, reason 646 µs / 1.01 ms, act 598 µs /
 //! 1.45 ms.
+//!
+//! Trained models, fp32 vs int8 (`dynamind-export --run R --out B --precision P [--calibration
+//! D] --latency-runs 100|200`, debug build, same machine; max abs error vs the trainer's golden
+//! over all its cases, tract median):
+//!
+//! | run | graph | fp32 err | int8 err | fp32 µs | int8 µs | fp32 KB | int8 KB |
+//! |---|---|---|---|---|---|---|---|
+//! | demo spec (D = 128), 10 training steps, 158 cases | frame | 4.5e-8 | 3.5e-4 | 602 | 1172 | 966 | 270 |
+//! | | reason | 5.1e-7 | 2.1e-2 | 296 | 715 | 791 | 224 |
+//! | | act | 6.0e-7 | 1.3e-2 (gripper 100%) | 498 | 1154 | 793 | 225 |
+//! | | total | | | | | 2551 | 721 (3.5×) |
+//! | tiny (D = 32), 2000 steps, 187 cases, calibrated on sim frames | frame | 3.6e-7 | 5.0e-3 | 69 | 184 | 141 | 38 |
+//! | | reason | 2.6e-7 | 1.5e-2 | 92 | 302 | 55 | 25 |
+//! | | act | 1.9e-6 | 8.3e-2 (gripper 100%) | 125 | 529 | 58 | 28 |
 //!
 //! Reading: on x86 at batch 1 every int8 form is slower than tract's fp32 (the QLinearConv
 //! chain doubles the frame graph; dynamic quantisation adds 150–300 µs per transformer), as the

@@ -196,6 +196,25 @@ fn baseline_variants_export_without_a_reason_graph() {
 }
 
 #[test]
+fn equal_weighting_scores_every_frame_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        weighting: dynamind_firmware_config::model::Weighting::Equal,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 12);
+    let out = tmp.path().join("b");
+    export(&run, &out, &opts(Precision::Fp32)).unwrap();
+    check_bundle_against_golden(&run, &out, 1e-4);
+    let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+    assert!(
+        g.cases[&GraphRole::Frame]
+            .iter()
+            .all(|c| c.outputs[1] == vec![1.0])
+    );
+}
+
+#[test]
 fn a_golden_that_disagrees_with_the_weights_fails_the_fp32_gate() {
     let tmp = tempfile::tempdir().unwrap();
     let spec = tiny_spec();
