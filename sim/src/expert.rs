@@ -429,4 +429,40 @@ mod tests {
             w.step(0.05);
         }
     }
+
+    #[test]
+    fn expert_recovers_from_random_perturbations() {
+        // Random joint wiggles and gripper toggles first (blocks may get pushed or grasped), then
+        // the expert takes over from wherever the world is: what a DAgger-style labeller needs.
+        let cfg = crate::default_config();
+        for fam in TaskFamily::ALL {
+            let (mut ok, n) = (0, 30);
+            for e in 0..n {
+                let mut r = Rng::new(e);
+                let task = Task::sample(fam, &mut r);
+                let mut w = World::new(&cfg, &task, e);
+                let mut tgt = [0.0f32; 3];
+                for _ in 0..5 + r.below(15) {
+                    for t in tgt.iter_mut() {
+                        *t += r.range_f32(-0.08, 0.08);
+                    }
+                    w.set_joint_targets(&tgt);
+                    w.set_gripper_closed(r.chance(0.5));
+                    w.step(0.05);
+                }
+                let mut x = Expert::new(&task, e);
+                for _ in 0..crate::env::max_steps(&task) {
+                    if w.success() {
+                        break;
+                    }
+                    let a = x.act(&w);
+                    w.set_joint_targets(&a[..3]);
+                    w.set_gripper_closed(a[3] > 0.5);
+                    w.step(0.05);
+                }
+                ok += usize::from(w.success());
+            }
+            assert!(ok * 100 >= 98 * n as usize, "{fam}: {ok}/{n}");
+        }
+    }
 }
