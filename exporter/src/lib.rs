@@ -14,7 +14,7 @@
 //! it with `dynamind_firmware_config::instruction::encode`. A killed export can leave a hidden
 //! `.NAME.tmp-PID` directory beside the destination, never a partial `NAME`.
 //!
-//! Two independent checks back the graphs: [`reference`] (plain Rust) reproduces the trainer's
+//! Two independent checks back the graphs: [`mod@reference`] (plain Rust) reproduces the trainer's
 //! own golden within 1e-4 (`tests/trained.rs`), and ONNX Runtime 1.32 runs every fp32 and int8
 //! graph to the same errors as tract (`scripts/ort_check.py`; tiny trained fp32 ≤ 1.9e-6).
 //!
@@ -69,10 +69,10 @@
 //!
 //! | run | graph | fp32 err | int8 err | fp32 µs | int8 µs | fp32 KB | int8 KB |
 //! |---|---|---|---|---|---|---|---|
-//! | demo spec (D = 128), 10 training steps, 158 cases | frame | 4.5e-8 | 3.5e-4 | 602 | 1172 | 966 | 270 |
-//! | | reason | 5.1e-7 | 2.1e-2 | 296 | 715 | 791 | 224 |
-//! | | act | 6.0e-7 | 1.3e-2 (gripper 100%) | 498 | 1154 | 793 | 225 |
-//! | | total | | | | | 2551 | 721 (3.5×) |
+//! | `runs/demo` (D = 128, 800 steps), 158 cases, int8 calibrated on `data/demo` | frame | 7.5e-8 | 1.9e-3 | 607 | 1171 | 966 | 270 |
+//! | | reason | 4.5e-7 | 1.7e-2 | 300 | 670 | 791 | 224 |
+//! | | act | 3.3e-6 | 6.5e-2 (gripper 100%) | 349 | 808 | 793 | 225 |
+//! | | total | | | | | 2551 | 721 (3.54×) |
 //! | tiny (D = 32), 2000 steps, 187 cases, calibrated on sim frames | frame | 3.6e-7 | 5.0e-3 | 69 | 184 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 302 | 55 | 25 |
 //! | | act | 1.9e-6 | 8.3e-2 (gripper 100%) | 125 | 529 | 58 | 28 |
