@@ -727,6 +727,11 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                     i.reason_us,
                     i.act_us
                 )?;
+                write!(out, ",\"action\":[")?;
+                for (k, v) in i.action[..i.action_len].iter().enumerate() {
+                    write!(out, "{}{}", if k > 0 { "," } else { "" }, json_f32(*v))?;
+                }
+                write!(out, "]")?;
             }
             if let Some(c) = r.command {
                 write!(out, ",\"command_rad\":[")?;

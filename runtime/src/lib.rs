@@ -1,5 +1,22 @@
 //! The DynaMind Edge runtime: the tract engine, the safety filter, the control loop and the CAN
 //! backends behind one [`can::Bus`] trait.
+//!
+//! A tick, as [`control::ControlLoop::tick`] runs it top to bottom: decode what the bus holds
+//! (feedback, e-stop) → take the newest camera frame from the [`frames`] ring → [`engine::Engine::step`]
+//! (frame graph → window fusion → reason graph when a window closes → act graph, state in
+//! preallocated rings) → [`safety::SafetyFilter`] (limits, max step, gripper range, NaN/Inf hold)
+//! → heartbeat → joint and gripper command frames. The deadline watchdog, feedback timeout,
+//! latched e-stop and the stop-on-signal sequence live in the same file.
+//!
+//! * [`engine`]: bundle loading (SHA-256, shapes vs `ModelSpec::expected_io`, tract optimise once,
+//!   one `SimpleState` per graph) and the per-tick inference semantics of
+//!   `dynamind_firmware_config::model`; no heap allocation of its own per tick
+//!   (`tests/alloc_per_tick.rs`; tract's own allocations are counted via [`alloc_probe`]).
+//! * [`can`]: [`can::Frame`] / [`can::Bus`], the in-process [`can::virtual_bus`], the candump
+//!   [`can::recorder`] and replayer, SocketCAN (`can::socketcan`, when built).
+//! * [`demo`]: `dynamind demo`, the bundled model driving the sim arm's firmware over the virtual
+//!   bus, laid out episode for episode like `dynamind-train eval`.
+//! * [`mod@bench`]: `dynamind bench`, latency and allocation measurements of the engine.
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 

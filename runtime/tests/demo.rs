@@ -67,6 +67,11 @@ fn demo_loop_drives_the_sim_firmware_and_records_both_directions() {
     let first: serde_json::Value = serde_json::from_str(trace.lines().next().unwrap()).unwrap();
     assert_eq!(first["goal_source"], "reasoned");
     assert!(first["command_rad"].as_array().unwrap().len() == 3);
+    assert_eq!(
+        first["action"].as_array().unwrap().len(),
+        4,
+        "raw action: 3 joints + gripper logit"
+    );
     // Same seed, same episodes: the demo is deterministic.
     let again = demo::run(&cfg, &mut engine, &opts, None, None, |_| {}).unwrap();
     assert_eq!(again.episodes, report.episodes);

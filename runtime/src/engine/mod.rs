@@ -13,6 +13,7 @@ mod ring;
 pub use ring::Ring;
 
 use crate::alloc_probe::tract_scope;
+use dynamind_firmware_config::MAX_JOINTS;
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::{
     DType, FUSION_EPS, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, TensorInfo, Variant,
@@ -119,6 +120,10 @@ pub struct StepInfo {
     pub reason_us: u32,
     /// Time in the act graph (µs).
     pub act_us: u32,
+    /// The raw action (joint targets, gripper logit); only `..action_len` is meaningful.
+    pub action: [f32; MAX_JOINTS + 1],
+    /// Length of the action.
+    pub action_len: usize,
 }
 
 /// One loaded graph: the optimised plan, its reused state and its preallocated input tensors.
@@ -539,6 +544,9 @@ impl Engine {
             let g = a - 1;
             slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
         }
+        let n = a.min(MAX_JOINTS + 1);
+        info.action[..n].copy_from_slice(&self.action[..n]);
+        info.action_len = n;
         self.tick += 1;
         self.info = info;
         Ok(&self.action)
