@@ -56,7 +56,10 @@ pub enum BlobError {
 impl fmt::Display for BlobError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            BlobError::BadMagic(m) => write!(f, "not a DynaMind config blob (magic {m:02x?}, expected \"DMCF\")"),
+            BlobError::BadMagic(m) => write!(
+                f,
+                "not a DynaMind config blob (magic {m:02x?}, expected \"DMCF\")"
+            ),
             BlobError::UnsupportedVersion { found, supported } => write!(
                 f,
                 "config blob format version {found} is not supported (this build reads version {supported})"
@@ -104,23 +107,37 @@ pub fn encode(cfg: &DeviceConfig, out: &mut [u8]) -> Result<usize, BlobError> {
 /// Check and decode a blob, then validate the configuration it holds.
 pub fn decode(blob: &[u8]) -> Result<DeviceConfig, BlobError> {
     if blob.len() < 4 {
-        return Err(BlobError::Length { declared: HEADER_LEN + CRC_LEN, actual: blob.len() });
+        return Err(BlobError::Length {
+            declared: HEADER_LEN + CRC_LEN,
+            actual: blob.len(),
+        });
     }
     let magic = [blob[0], blob[1], blob[2], blob[3]];
     if magic != MAGIC {
         return Err(BlobError::BadMagic(magic));
     }
     if blob.len() < HEADER_LEN + CRC_LEN {
-        return Err(BlobError::Length { declared: HEADER_LEN + CRC_LEN, actual: blob.len() });
+        return Err(BlobError::Length {
+            declared: HEADER_LEN + CRC_LEN,
+            actual: blob.len(),
+        });
     }
     let found = u16::from_le_bytes([blob[4], blob[5]]);
     if found != FORMAT_VERSION {
-        return Err(BlobError::UnsupportedVersion { found, supported: FORMAT_VERSION });
+        return Err(BlobError::UnsupportedVersion {
+            found,
+            supported: FORMAT_VERSION,
+        });
     }
     let payload_len = u32::from_le_bytes([blob[6], blob[7], blob[8], blob[9]]) as usize;
-    let declared = HEADER_LEN.saturating_add(payload_len).saturating_add(CRC_LEN);
+    let declared = HEADER_LEN
+        .saturating_add(payload_len)
+        .saturating_add(CRC_LEN);
     if declared != blob.len() {
-        return Err(BlobError::Length { declared, actual: blob.len() });
+        return Err(BlobError::Length {
+            declared,
+            actual: blob.len(),
+        });
     }
     let body = HEADER_LEN + payload_len;
     let stored = u32::from_le_bytes([blob[body], blob[body + 1], blob[body + 2], blob[body + 3]]);
@@ -171,10 +188,18 @@ mod tests {
 
         let mut b = good.clone();
         b[4] = 9;
-        assert_eq!(decode(&b), Err(BlobError::UnsupportedVersion { found: 9, supported: 1 }));
+        assert_eq!(
+            decode(&b),
+            Err(BlobError::UnsupportedVersion {
+                found: 9,
+                supported: 1
+            })
+        );
 
         let b = &good[..good.len() - 1];
-        assert!(matches!(decode(b), Err(BlobError::Length { actual, .. }) if actual == good.len() - 1));
+        assert!(
+            matches!(decode(b), Err(BlobError::Length { actual, .. }) if actual == good.len() - 1)
+        );
 
         let mut b = good.clone();
         b[HEADER_LEN + 3] ^= 0x40;
@@ -191,6 +216,9 @@ mod tests {
     #[test]
     fn small_buffer_is_an_error_not_a_panic() {
         let mut small = [0u8; 20];
-        assert_eq!(encode(&example(), &mut small), Err(BlobError::BufferTooSmall));
+        assert_eq!(
+            encode(&example(), &mut small),
+            Err(BlobError::BufferTooSmall)
+        );
     }
 }

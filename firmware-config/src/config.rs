@@ -279,7 +279,10 @@ impl fmt::Display for ValidationError {
         use ValidationErrorKind::*;
         write!(f, "{}: ", self.path)?;
         match self.kind {
-            NoJoints => write!(f, "the arm needs at least one [[arm.joints]] table (at most {MAX_JOINTS})"),
+            NoJoints => write!(
+                f,
+                "the arm needs at least one [[arm.joints]] table (at most {MAX_JOINTS})"
+            ),
             Empty => write!(f, "must not be empty"),
             BadInterfaceName => write!(
                 f,
@@ -305,14 +308,20 @@ impl fmt::Display for ValidationError {
                 "CAN id {id:#x} does not fit the configured can.id_format; allowed: 0x0 to {max:#x}"
             ),
             DuplicateId { id, other } => {
-                write!(f, "CAN id {id:#x} is already used by {other}; every frame needs its own id")
+                write!(
+                    f,
+                    "CAN id {id:#x} is already used by {other}; every frame needs its own id"
+                )
             }
             DuplicateName { other } => {
                 write!(f, "joint name is already used by arm.joints[{other}]")
             }
             DataBitrateMissing => write!(f, "required when can.mode = \"fd\""),
             DataBitrateForClassic => {
-                write!(f, "only allowed when can.mode = \"fd\"; remove it for classic CAN")
+                write!(
+                    f,
+                    "only allowed when can.mode = \"fd\"; remove it for classic CAN"
+                )
             }
             StepExceedsVelocity { allowed } => write!(
                 f,
@@ -575,7 +584,10 @@ impl DeviceConfig {
                 can.controller_heartbeat_id,
                 FieldPath::new("can", "controller_heartbeat_id"),
             ),
-            (can.arm_heartbeat_id, FieldPath::new("can", "arm_heartbeat_id")),
+            (
+                can.arm_heartbeat_id,
+                FieldPath::new("can", "arm_heartbeat_id"),
+            ),
             (can.fault_id, FieldPath::new("can", "fault_id")),
             (g.command_id, FieldPath::new("arm.gripper", "command_id")),
             (g.feedback_id, FieldPath::new("arm.gripper", "feedback_id")),

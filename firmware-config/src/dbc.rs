@@ -27,11 +27,24 @@ struct Msg {
 
 fn sig(name: String, start: u32, size: u32, signed: bool, factor: f64, unit: &'static str) -> Sig {
     let (min, max) = if signed {
-        (-(2f64.powi(size as i32 - 1)) * factor, (2f64.powi(size as i32 - 1) - 1.0) * factor)
+        (
+            -(2f64.powi(size as i32 - 1)) * factor,
+            (2f64.powi(size as i32 - 1) - 1.0) * factor,
+        )
     } else {
         (0.0, (2f64.powi(size as i32) - 1.0) * factor)
     };
-    Sig { name, start, size, signed, factor, min, max, unit, values: &[] }
+    Sig {
+        name,
+        start,
+        size,
+        signed,
+        factor,
+        min,
+        max,
+        unit,
+        values: &[],
+    }
 }
 
 const STATES: &[(u32, &str)] = &[
@@ -140,7 +153,11 @@ fn messages(cfg: &DeviceConfig) -> Vec<Msg> {
         ],
     });
     for (id, name, sender) in [
-        (cfg.can.controller_heartbeat_id, "ControllerHeartbeat", "Controller"),
+        (
+            cfg.can.controller_heartbeat_id,
+            "ControllerHeartbeat",
+            "Controller",
+        ),
         (cfg.can.arm_heartbeat_id, "ArmHeartbeat", "Arm"),
     ] {
         let p = name.to_ascii_lowercase();
@@ -193,7 +210,11 @@ pub fn to_dbc(cfg: &DeviceConfig) -> String {
     let _ = writeln!(s, "BS_:\n");
     let _ = writeln!(s, "BU_: Controller Arm\n");
     for m in &msgs {
-        let receiver = if m.sender == "Controller" { "Arm" } else { "Controller" };
+        let receiver = if m.sender == "Controller" {
+            "Arm"
+        } else {
+            "Controller"
+        };
         let _ = writeln!(s, "BO_ {} {}: {} {}", m.id | ext, m.name, m.len, m.sender);
         for g in &m.signals {
             let _ = writeln!(
@@ -254,7 +275,7 @@ mod tests {
         can_dbc::Dbc::try_from(text.as_str()).unwrap_or_else(|e| panic!("{e:?}\n{text}"))
     }
 
-    fn find<'a>(dbc: &'a can_dbc::Dbc, id: u32) -> &'a can_dbc::Message {
+    fn find(dbc: &can_dbc::Dbc, id: u32) -> &can_dbc::Message {
         dbc.messages
             .iter()
             .find(|m| match m.id {
@@ -265,7 +286,11 @@ mod tests {
     }
 
     fn value(m: &can_dbc::Message, name: &str, data: &[u8]) -> f64 {
-        let s = m.signals.iter().find(|s| s.name == name).unwrap_or_else(|| panic!("no signal {name}"));
+        let s = m
+            .signals
+            .iter()
+            .find(|s| s.name == name)
+            .unwrap_or_else(|| panic!("no signal {name}"));
         decode_signal(s, data)
     }
 
@@ -282,7 +307,11 @@ mod tests {
         assert_eq!(dbc.messages.len(), cfg.frame_ids().count());
         for (id, path) in cfg.frame_ids() {
             let m = find(&dbc, id);
-            let want = if path.field.contains("heartbeat") || path.field == "estop_id" { 2 } else { 8 };
+            let want = if path.field.contains("heartbeat") || path.field == "estop_id" {
+                2
+            } else {
+                8
+            };
             assert_eq!(m.size, want, "{path}");
             // signals stay inside the payload
             for s in &m.signals {
@@ -296,47 +325,102 @@ mod tests {
         let cfg = example();
         let dbc = parse(&cfg);
         let j = &cfg.arm.joints[1];
-        let cmd = emit(&cfg, Message::JointCommand {
-            joint: 1,
-            repr: JointCommandRepr { position_lsb: j.rad_to_lsb(-1.2345), max_velocity_mrad_s: 1500, sequence: 9, enable: true },
-        });
+        let cmd = emit(
+            &cfg,
+            Message::JointCommand {
+                joint: 1,
+                repr: JointCommandRepr {
+                    position_lsb: j.rad_to_lsb(-1.2345),
+                    max_velocity_mrad_s: 1500,
+                    sequence: 9,
+                    enable: true,
+                },
+            },
+        );
         let m = find(&dbc, j.command_id);
         assert!((value(m, "elbow_target", &cmd) + 1.2345).abs() < 1e-5);
         assert!((value(m, "elbow_max_velocity", &cmd) - 1.5).abs() < 1e-9);
         assert_eq!(value(m, "elbow_command_sequence", &cmd), 9.0);
         assert_eq!(value(m, "elbow_enable", &cmd), 1.0);
 
-        let fb = emit(&cfg, Message::JointFeedback {
-            joint: 1,
-            repr: JointFeedbackRepr { position_lsb: -200, velocity_mrad_s: -250, sequence: 3, status: STATUS_ENABLED | STATUS_LIMITED },
-        });
+        let fb = emit(
+            &cfg,
+            Message::JointFeedback {
+                joint: 1,
+                repr: JointFeedbackRepr {
+                    position_lsb: -200,
+                    velocity_mrad_s: -250,
+                    sequence: 3,
+                    status: STATUS_ENABLED | STATUS_LIMITED,
+                },
+            },
+        );
         let m = find(&dbc, j.feedback_id);
         assert!((value(m, "elbow_position", &fb) + 0.002).abs() < 1e-9);
         assert!((value(m, "elbow_velocity", &fb) + 0.25).abs() < 1e-9);
         assert_eq!(value(m, "elbow_limited", &fb), 1.0);
         assert_eq!(value(m, "elbow_holding", &fb), 0.0);
 
-        let g = emit(&cfg, Message::GripperCommand(GripperCommandRepr { opening_um: 12_500, effort_cn: 2000, sequence: 1, enable: true }));
+        let g = emit(
+            &cfg,
+            Message::GripperCommand(GripperCommandRepr {
+                opening_um: 12_500,
+                effort_cn: 2000,
+                sequence: 1,
+                enable: true,
+            }),
+        );
         let m = find(&dbc, cfg.arm.gripper.command_id);
         assert!((value(m, "gripper_target_opening", &g) - 12.5).abs() < 1e-9);
         assert!((value(m, "gripper_max_effort", &g) - 20.0).abs() < 1e-9);
 
-        let gf = emit(&cfg, Message::GripperFeedback(GripperFeedbackRepr { opening_um: 3000, effort_cn: 150, sequence: 2, status: STATUS_GRASPING }));
+        let gf = emit(
+            &cfg,
+            Message::GripperFeedback(GripperFeedbackRepr {
+                opening_um: 3000,
+                effort_cn: 150,
+                sequence: 2,
+                status: STATUS_GRASPING,
+            }),
+        );
         let m = find(&dbc, cfg.arm.gripper.feedback_id);
         assert!((value(m, "gripper_opening", &gf) - 3.0).abs() < 1e-9);
         assert_eq!(value(m, "gripper_grasping", &gf), 1.0);
 
-        let hb = emit(&cfg, Message::ArmHeartbeat(HeartbeatRepr { sequence: 200, state: NodeState::Holding }));
+        let hb = emit(
+            &cfg,
+            Message::ArmHeartbeat(HeartbeatRepr {
+                sequence: 200,
+                state: NodeState::Holding,
+            }),
+        );
         let m = find(&dbc, cfg.can.arm_heartbeat_id);
         assert_eq!(value(m, "armheartbeat_sequence", &hb), 200.0);
-        assert_eq!(value(m, "armheartbeat_state", &hb), NodeState::Holding as u8 as f64);
+        assert_eq!(
+            value(m, "armheartbeat_state", &hb),
+            NodeState::Holding as u8 as f64
+        );
 
-        let es = emit(&cfg, Message::EStop(EStopRepr { command: EStopCommand::Reset, source: Source::Operator }));
+        let es = emit(
+            &cfg,
+            Message::EStop(EStopRepr {
+                command: EStopCommand::Reset,
+                source: Source::Operator,
+            }),
+        );
         let m = find(&dbc, cfg.can.estop_id);
         assert_eq!(value(m, "estop_command", &es), 2.0);
         assert_eq!(value(m, "estop_source", &es), 3.0);
 
-        let f = emit(&cfg, Message::Fault(FaultRepr { source: Source::Controller, severity: Severity::Fault, code: FaultCode::TxOverflow, detail: 0x101 }));
+        let f = emit(
+            &cfg,
+            Message::Fault(FaultRepr {
+                source: Source::Controller,
+                severity: Severity::Fault,
+                code: FaultCode::TxOverflow,
+                detail: 0x101,
+            }),
+        );
         let m = find(&dbc, cfg.can.fault_id);
         assert_eq!(value(m, "fault_code", &f), 8.0);
         assert_eq!(value(m, "fault_detail", &f), 257.0);

@@ -72,7 +72,11 @@ pub fn fnv1a(parts: &[&[u8]]) -> u32 {
 fn add(out: &mut [f32], parts: &[&[u8]], weight: f32) {
     let h = fnv1a(parts);
     let bucket = (h as usize) % out.len();
-    out[bucket] += if h & 0x8000_0000 != 0 { -weight } else { weight };
+    out[bucket] += if h & 0x8000_0000 != 0 {
+        -weight
+    } else {
+        weight
+    };
 }
 
 fn normalise_word(raw: &[u8], buf: &mut [u8; MAX_WORD]) -> Option<usize> {
@@ -204,7 +208,11 @@ mod tests {
         assert!(cos(&a, &other) < 0.5, "{}", cos(&a, &other));
         let red = enc("reach the red block");
         let green = enc("reach the green block");
-        assert!(cos(&red, &green) < 0.8, "colour must matter: {}", cos(&red, &green));
+        assert!(
+            cos(&red, &green) < 0.8,
+            "colour must matter: {}",
+            cos(&red, &green)
+        );
     }
 
     #[test]

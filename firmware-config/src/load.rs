@@ -22,8 +22,8 @@ pub struct LoadError {
     pub field: Option<String>,
     /// What is wrong and what is allowed.
     pub message: String,
-    /// The rule that was broken, for rule violations.
-    pub validation: Option<ValidationError>,
+    /// The rule that was broken, for rule violations (boxed: it is large and errors are rare).
+    pub validation: Option<Box<ValidationError>>,
 }
 
 impl fmt::Display for LoadError {
@@ -36,10 +36,10 @@ impl fmt::Display for LoadError {
             }
         }
         write!(f, ": ")?;
-        if let Some(field) = &self.field {
-            if !self.message.starts_with(field.as_str()) {
-                write!(f, "{field}: ")?;
-            }
+        if let Some(field) = &self.field
+            && !self.message.starts_with(field.as_str())
+        {
+            write!(f, "{field}: ")?;
         }
         write!(f, "{}", self.message)
     }
@@ -86,7 +86,7 @@ pub fn from_toml_str(text: &str, file: &Path) -> Result<DeviceConfig, LoadError>
             column,
             field: Some(v.path.to_string()),
             message: v.to_string(),
-            validation: Some(v),
+            validation: Some(Box::new(v)),
         }
     })?;
     Ok(cfg)
@@ -103,7 +103,10 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
 fn locate(text: &str, path: &FieldPath) -> Option<usize> {
     use toml::de::{DeTable, DeValue};
     fn entry<'a, 'i>(table: &'a DeTable<'i>, key: &str) -> Option<&'a toml::Spanned<DeValue<'i>>> {
-        table.iter().find(|(k, _)| k.get_ref() == key).map(|(_, v)| v)
+        table
+            .iter()
+            .find(|(k, _)| k.get_ref() == key)
+            .map(|(_, v)| v)
     }
     let doc = DeTable::parse(text).ok()?;
     let mut table: &DeTable<'_> = doc.get_ref();
@@ -111,11 +114,11 @@ fn locate(text: &str, path: &FieldPath) -> Option<usize> {
     let mut parts = path.section.split('.').peekable();
     while let Some(part) = parts.next() {
         let mut v = entry(table, part)?;
-        if parts.peek().is_none() {
-            if let Some(i) = path.index {
-                // `[[arm.joints]]` is an array of tables: step into the i-th one.
-                v = v.get_ref().as_array()?.get(i)?;
-            }
+        if parts.peek().is_none()
+            && let Some(i) = path.index
+        {
+            // `[[arm.joints]]` is an array of tables: step into the i-th one.
+            v = v.get_ref().as_array()?.get(i)?;
         }
         span = v.span();
         table = v.get_ref().as_table()?;
@@ -141,7 +144,12 @@ mod tests {
 
     /// The last line containing `needle` (the second of two equal lines is the offending one).
     fn last_line_of(needle: &str, text: &str) -> usize {
-        text.lines().collect::<Vec<_>>().iter().rposition(|l| l.contains(needle)).unwrap() + 1
+        text.lines()
+            .collect::<Vec<_>>()
+            .iter()
+            .rposition(|l| l.contains(needle))
+            .unwrap()
+            + 1
     }
 
     #[test]
@@ -155,25 +163,104 @@ mod tests {
     #[test]
     fn bad_configs_each_get_their_own_error() {
         let cases: Vec<(String, &str, &str)> = vec![
-            (with("rate_hz = 20", "rate_hz = 20\nspeed = 3"), "unknown field `speed`", "speed = 3"),
-            (with("min_position_rad = -2.6", "min_position_rad = 2.9"), "arm.joints[0].max_position_rad: lower limit 2.9 must be below", "max_position_rad = 2.6"),
-            (with("feedback_id = 0x182", "feedback_id = 0x181"), "arm.joints[1].feedback_id: CAN id 0x181 is already used by arm.joints[0].feedback_id", "feedback_id = 0x181"),
-            (with("command_id = 0x101", "command_id = 0x901"), "arm.joints[0].command_id: CAN id 0x901 does not fit", "command_id = 0x901"),
-            (with("rate_hz = 20", "rate_hz = 0"), "control.rate_hz: 0 is out of range; allowed: 1 to 1000", "rate_hz = 0"),
-            (with("max_step_rad = 0.08", "max_step_rad = 0.5"), "arm.joints[0].max_step_rad: larger than the velocity limit allows", "max_step_rad = 0.5"),
-            (with("mode = \"classic\"", "mode = \"fd\""), "can.data_bitrate: required when can.mode = \"fd\"", "[can]"),
-            (with("mode = \"classic\"", "mode = \"flexible\""), "unknown variant `flexible`", "mode = \"flexible\""),
-            (with("interface = \"vcan0\"", "interface = \"vcan 0\""), "can.interface: interface names are", "interface = \"vcan 0\""),
-            (with("heartbeat_timeout_ms = 250", "heartbeat_timeout_ms = 40"), "control.heartbeat_timeout_ms: must be longer than control.heartbeat_period_ms (50)", "heartbeat_timeout_ms = 40"),
-            (with("deadline_budget_us = 40000", "deadline_budget_us = 90000"), "control.deadline_budget_us: must fit in one control period; allowed: 1 to 50000", "deadline_budget_us = 90000"),
-            (with("max_velocity_rad_s = 2.0", "max_velocity_rad_s = -1.0"), "arm.joints[0].max_velocity_rad_s: -1 is out of range", "max_velocity_rad_s = -1.0"),
-            (with("max_opening_mm = 80.0", "max_opening_mm = -5.0"), "arm.gripper.max_opening_mm: -5 is out of range", "max_opening_mm = -5.0"),
-            (with("bitrate = 1000000", "bitrate = 5"), "can.bitrate: 5 is out of range; allowed: 10000 to 1000000", "bitrate = 5"),
-            (with("instruction = \"put the red block in the bin\"", "instruction = \"  \""), "model.instruction: must not be empty", "instruction = \"  \""),
-            (with("[arm.gripper]", "[arm.grip]"), "unknown field `grip`", "[arm.grip]"),
-            (with("bitrate = 1000000", "bitrate = \"fast\""), "invalid type: string \"fast\", expected u32", "bitrate = \"fast\""),
-            (with("rate_hz = 20", "rate_hz = 20\nrate_hz = 30"), "duplicate key", "rate_hz = 30"),
-            (with("name = \"elbow\"", "name = \"shoulder\""), "arm.joints[1].name: joint name is already used by arm.joints[0]", "name = \"shoulder\""),
+            (
+                with("rate_hz = 20", "rate_hz = 20\nspeed = 3"),
+                "unknown field `speed`",
+                "speed = 3",
+            ),
+            (
+                with("min_position_rad = -2.6", "min_position_rad = 2.9"),
+                "arm.joints[0].max_position_rad: lower limit 2.9 must be below",
+                "max_position_rad = 2.6",
+            ),
+            (
+                with("feedback_id = 0x182", "feedback_id = 0x181"),
+                "arm.joints[1].feedback_id: CAN id 0x181 is already used by arm.joints[0].feedback_id",
+                "feedback_id = 0x181",
+            ),
+            (
+                with("command_id = 0x101", "command_id = 0x901"),
+                "arm.joints[0].command_id: CAN id 0x901 does not fit",
+                "command_id = 0x901",
+            ),
+            (
+                with("rate_hz = 20", "rate_hz = 0"),
+                "control.rate_hz: 0 is out of range; allowed: 1 to 1000",
+                "rate_hz = 0",
+            ),
+            (
+                with("max_step_rad = 0.08", "max_step_rad = 0.5"),
+                "arm.joints[0].max_step_rad: larger than the velocity limit allows",
+                "max_step_rad = 0.5",
+            ),
+            (
+                with("mode = \"classic\"", "mode = \"fd\""),
+                "can.data_bitrate: required when can.mode = \"fd\"",
+                "[can]",
+            ),
+            (
+                with("mode = \"classic\"", "mode = \"flexible\""),
+                "unknown variant `flexible`",
+                "mode = \"flexible\"",
+            ),
+            (
+                with("interface = \"vcan0\"", "interface = \"vcan 0\""),
+                "can.interface: interface names are",
+                "interface = \"vcan 0\"",
+            ),
+            (
+                with("heartbeat_timeout_ms = 250", "heartbeat_timeout_ms = 40"),
+                "control.heartbeat_timeout_ms: must be longer than control.heartbeat_period_ms (50)",
+                "heartbeat_timeout_ms = 40",
+            ),
+            (
+                with("deadline_budget_us = 40000", "deadline_budget_us = 90000"),
+                "control.deadline_budget_us: must fit in one control period; allowed: 1 to 50000",
+                "deadline_budget_us = 90000",
+            ),
+            (
+                with("max_velocity_rad_s = 2.0", "max_velocity_rad_s = -1.0"),
+                "arm.joints[0].max_velocity_rad_s: -1 is out of range",
+                "max_velocity_rad_s = -1.0",
+            ),
+            (
+                with("max_opening_mm = 80.0", "max_opening_mm = -5.0"),
+                "arm.gripper.max_opening_mm: -5 is out of range",
+                "max_opening_mm = -5.0",
+            ),
+            (
+                with("bitrate = 1000000", "bitrate = 5"),
+                "can.bitrate: 5 is out of range; allowed: 10000 to 1000000",
+                "bitrate = 5",
+            ),
+            (
+                with(
+                    "instruction = \"put the red block in the bin\"",
+                    "instruction = \"  \"",
+                ),
+                "model.instruction: must not be empty",
+                "instruction = \"  \"",
+            ),
+            (
+                with("[arm.gripper]", "[arm.grip]"),
+                "unknown field `grip`",
+                "[arm.grip]",
+            ),
+            (
+                with("bitrate = 1000000", "bitrate = \"fast\""),
+                "invalid type: string \"fast\", expected u32",
+                "bitrate = \"fast\"",
+            ),
+            (
+                with("rate_hz = 20", "rate_hz = 20\nrate_hz = 30"),
+                "duplicate key",
+                "rate_hz = 30",
+            ),
+            (
+                with("name = \"elbow\"", "name = \"shoulder\""),
+                "arm.joints[1].name: joint name is already used by arm.joints[0]",
+                "name = \"shoulder\"",
+            ),
         ];
         let mut messages = std::collections::HashSet::new();
         for (text, expect, at) in &cases {
@@ -183,7 +270,10 @@ mod tests {
             assert!(shown.contains(expect), "expected {expect:?} in {shown:?}");
             let want = last_line_of(at, text);
             assert_eq!(e.line, Some(want), "{shown}");
-            assert!(messages.insert(e.message.clone()), "message repeated: {shown}");
+            assert!(
+                messages.insert(e.message.clone()),
+                "message repeated: {shown}"
+            );
         }
         assert!(cases.len() >= 10);
     }
@@ -203,6 +293,10 @@ mod tests {
     #[test]
     fn missing_file_names_the_file() {
         let e = load(Path::new("/nonexistent/arm.toml")).unwrap_err();
-        assert!(e.to_string().starts_with("/nonexistent/arm.toml: cannot read"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("/nonexistent/arm.toml: cannot read"),
+            "{e}"
+        );
     }
 }

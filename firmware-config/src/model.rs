@@ -147,7 +147,11 @@ pub struct SpecError {
 
 impl core::fmt::Display for SpecError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "model spec field `{}`: allowed {}", self.field, self.allowed)
+        write!(
+            f,
+            "model spec field `{}`: allowed {}",
+            self.field, self.allowed
+        )
     }
 }
 
@@ -188,7 +192,7 @@ impl ModelSpec {
         if self.embed_dim == 0 || self.embed_dim > 1024 {
             return e("embed_dim", "1 to 1024");
         }
-        if self.heads == 0 || self.embed_dim % u16::from(self.heads) != 0 {
+        if self.heads == 0 || !self.embed_dim.is_multiple_of(u16::from(self.heads)) {
             return e("heads", "a divisor of embed_dim");
         }
         if self.window == 0 || self.window > 64 {
@@ -200,7 +204,11 @@ impl ModelSpec {
         if self.context == 0 || self.context > 64 {
             return e("context", "1 to 64");
         }
-        if self.image_height < 16 || self.image_width < 16 || self.image_height > 256 || self.image_width > 256 {
+        if self.image_height < 16
+            || self.image_width < 16
+            || self.image_height > 256
+            || self.image_width > 256
+        {
             return e("image_height", "16 to 256 (and image_width)");
         }
         if self.joints == 0 || usize::from(self.joints) > crate::MAX_JOINTS {
@@ -213,7 +221,10 @@ impl ModelSpec {
             return e("ff_dim", "positive (and scorer_hidden)");
         }
         if self.conv_channels.is_empty() || self.conv_channels.len() != self.conv_strides.len() {
-            return e("conv_strides", "one stride per conv channel entry, at least one layer");
+            return e(
+                "conv_strides",
+                "one stride per conv channel entry, at least one layer",
+            );
         }
         if self.conv_strides.iter().any(|&s| s == 0 || s > 4) || self.conv_channels.contains(&0) {
             return e("conv_strides", "strides 1 to 4 and positive channel counts");
@@ -361,11 +372,14 @@ mod manifest {
         /// Read and check `dir/manifest.json` (format, spec, one graph per role at most).
         pub fn read(dir: &Path) -> Result<Self, ManifestError> {
             let file = dir.join(MANIFEST_FILE);
-            let err = |message: String| ManifestError { file: file.clone(), message };
-            let text = std::fs::read_to_string(&file).map_err(|e| err(format!("cannot read: {e}")))?;
-            let m: Manifest = serde_json::from_str(&text).map_err(|e| {
-                err(format!("line {}, column {}: {e}", e.line(), e.column()))
-            })?;
+            let err = |message: String| ManifestError {
+                file: file.clone(),
+                message,
+            };
+            let text =
+                std::fs::read_to_string(&file).map_err(|e| err(format!("cannot read: {e}")))?;
+            let m: Manifest = serde_json::from_str(&text)
+                .map_err(|e| err(format!("line {}, column {}: {e}", e.line(), e.column())))?;
             if m.format != MANIFEST_FORMAT {
                 return Err(err(format!(
                     "manifest format {} is not supported (this build reads {MANIFEST_FORMAT}); re-export the bundle",
@@ -415,11 +429,17 @@ mod manifest {
                 dtype,
                 shape: shape.to_vec(),
             };
-            let (h, w) = (usize::from(self.image_height), usize::from(self.image_width));
+            let (h, w) = (
+                usize::from(self.image_height),
+                usize::from(self.image_width),
+            );
             match role {
                 GraphRole::Frame => (
                     vec![t(IMAGE, DType::U8, &[1, 3, h, w])],
-                    vec![t(EMBEDDING, DType::F32, &[1, d]), t(SCORE, DType::F32, &[1, 1])],
+                    vec![
+                        t(EMBEDDING, DType::F32, &[1, d]),
+                        t(SCORE, DType::F32, &[1, 1]),
+                    ],
                 ),
                 GraphRole::Reason => (
                     vec![
@@ -476,7 +496,8 @@ pub(crate) mod tests {
         assert_eq!(s.conv_output_hw(), (4, 4));
         assert_eq!(s.conv_flat_dim(), 1024);
         let mut lorel = s.clone();
-        lorel.conv_channels = heapless::Vec::from_slice(&[32, 32, 64, 64, 128, 128, 256, 256]).unwrap();
+        lorel.conv_channels =
+            heapless::Vec::from_slice(&[32, 32, 64, 64, 128, 128, 256, 256]).unwrap();
         lorel.conv_strides = heapless::Vec::from_slice(&[2, 1, 2, 1, 2, 1, 2, 1]).unwrap();
         assert_eq!(lorel.conv_output_hw(), (2, 2), "64→32→31→15→14→7→6→3→2");
     }

@@ -737,7 +737,12 @@ impl FaultCode {
             9 => NonFiniteAction,
             10 => Shutdown,
             11 => InterfaceDown,
-            _ => return Err(Error::UnknownValue { field: "code", value: v }),
+            _ => {
+                return Err(Error::UnknownValue {
+                    field: "code",
+                    value: v,
+                });
+            }
         })
     }
 }
@@ -943,12 +948,12 @@ impl Message {
             FrameRole::ArmHeartbeat => Message::ArmHeartbeat(
                 HeartbeatRepr::parse(&Heartbeat::new_checked(data).map_err(p)?).map_err(p)?,
             ),
-            FrameRole::EStop => Message::EStop(
-                EStopRepr::parse(&EStop::new_checked(data).map_err(p)?).map_err(p)?,
-            ),
-            FrameRole::Fault => Message::Fault(
-                FaultRepr::parse(&Fault::new_checked(data).map_err(p)?).map_err(p)?,
-            ),
+            FrameRole::EStop => {
+                Message::EStop(EStopRepr::parse(&EStop::new_checked(data).map_err(p)?).map_err(p)?)
+            }
+            FrameRole::Fault => {
+                Message::Fault(FaultRepr::parse(&Fault::new_checked(data).map_err(p)?).map_err(p)?)
+            }
         })
     }
 
@@ -1024,7 +1029,8 @@ mod tests {
     fn joint_command_bytes_both_ways() {
         // position -12345 LSB, 1500 mrad/s, seq 7, enabled
         let bytes = [0xC7, 0xCF, 0xFF, 0xFF, 0xDC, 0x05, 0x07, 0x01];
-        let repr = JointCommandRepr::parse(&JointCommand::new_checked(&bytes[..]).unwrap()).unwrap();
+        let repr =
+            JointCommandRepr::parse(&JointCommand::new_checked(&bytes[..]).unwrap()).unwrap();
         assert_eq!(
             repr,
             JointCommandRepr {
@@ -1057,7 +1063,8 @@ mod tests {
     #[test]
     fn feedback_bytes_both_ways() {
         let bytes = [0x10, 0x27, 0x00, 0x00, 0x18, 0xFC, 0x03, 0x05];
-        let repr = JointFeedbackRepr::parse(&JointFeedback::new_checked(&bytes[..]).unwrap()).unwrap();
+        let repr =
+            JointFeedbackRepr::parse(&JointFeedback::new_checked(&bytes[..]).unwrap()).unwrap();
         assert_eq!(repr.position_lsb, 10_000);
         assert_eq!(repr.velocity_mrad_s, -1000);
         assert_eq!(repr.sequence, 3);
@@ -1079,13 +1086,25 @@ mod tests {
     #[test]
     fn heartbeat_estop_fault_bytes_both_ways() {
         let hb = HeartbeatRepr::parse(&Heartbeat::new_checked(&[0x2A, 0x02][..]).unwrap()).unwrap();
-        assert_eq!(hb, HeartbeatRepr { sequence: 42, state: NodeState::Running });
+        assert_eq!(
+            hb,
+            HeartbeatRepr {
+                sequence: 42,
+                state: NodeState::Running
+            }
+        );
         let mut out = [0u8; 2];
         hb.emit(&mut Heartbeat::new_unchecked(&mut out[..]));
         assert_eq!(out, [0x2A, 0x02]);
 
         let es = EStopRepr::parse(&EStop::new_checked(&[0x01, 0x03][..]).unwrap()).unwrap();
-        assert_eq!(es, EStopRepr { command: EStopCommand::Stop, source: Source::Operator });
+        assert_eq!(
+            es,
+            EStopRepr {
+                command: EStopCommand::Stop,
+                source: Source::Operator
+            }
+        );
         es.emit(&mut EStop::new_unchecked(&mut out[..]));
         assert_eq!(out, [0x01, 0x03]);
 
@@ -1117,16 +1136,26 @@ mod tests {
         );
         let reserved = [0, 0, 0, 0, 0, 0, 0, 0x80];
         assert_eq!(
-            JointCommandRepr::parse(&JointCommand::new_checked(&reserved[..]).unwrap()).unwrap_err(),
-            Error::ReservedBits { offset: 7, value: 0x80 }
+            JointCommandRepr::parse(&JointCommand::new_checked(&reserved[..]).unwrap())
+                .unwrap_err(),
+            Error::ReservedBits {
+                offset: 7,
+                value: 0x80
+            }
         );
         assert!(matches!(
             HeartbeatRepr::parse(&Heartbeat::new_checked(&[0, 9][..]).unwrap()),
-            Err(Error::UnknownValue { field: "state", value: 9 })
+            Err(Error::UnknownValue {
+                field: "state",
+                value: 9
+            })
         ));
         assert!(matches!(
             EStopRepr::parse(&EStop::new_checked(&[7, 1][..]).unwrap()),
-            Err(Error::UnknownValue { field: "command", .. })
+            Err(Error::UnknownValue {
+                field: "command",
+                ..
+            })
         ));
     }
 
@@ -1137,11 +1166,15 @@ mod tests {
         assert_eq!(e.id, 0x181);
         assert_eq!(e.to_string(), "frame 0x181: payload has 3 bytes, needs 8");
         assert_eq!(
-            Message::decode(&cfg, 0x333, false, &[0; 8]).unwrap_err().kind,
+            Message::decode(&cfg, 0x333, false, &[0; 8])
+                .unwrap_err()
+                .kind,
             DecodeErrorKind::UnknownId
         );
         assert_eq!(
-            Message::decode(&cfg, 0x181, true, &[0; 8]).unwrap_err().kind,
+            Message::decode(&cfg, 0x181, true, &[0; 8])
+                .unwrap_err()
+                .kind,
             DecodeErrorKind::WrongIdFormat
         );
     }
@@ -1163,35 +1196,73 @@ mod tests {
             Just(NodeState::EStopped),
             Just(NodeState::Fault)
         ];
-        let source = prop_oneof![Just(Source::Controller), Just(Source::Arm), Just(Source::Operator)];
+        let source = prop_oneof![
+            Just(Source::Controller),
+            Just(Source::Arm),
+            Just(Source::Operator)
+        ];
         prop_oneof![
-            (0u8..3, any::<i32>(), any::<u16>(), any::<u8>(), any::<bool>()).prop_map(
-                |(joint, position_lsb, max_velocity_mrad_s, sequence, enable)| Message::JointCommand {
-                    joint,
-                    repr: JointCommandRepr { position_lsb, max_velocity_mrad_s, sequence, enable }
-                }
-            ),
+            (
+                0u8..3,
+                any::<i32>(),
+                any::<u16>(),
+                any::<u8>(),
+                any::<bool>()
+            )
+                .prop_map(
+                    |(joint, position_lsb, max_velocity_mrad_s, sequence, enable)| {
+                        Message::JointCommand {
+                            joint,
+                            repr: JointCommandRepr {
+                                position_lsb,
+                                max_velocity_mrad_s,
+                                sequence,
+                                enable,
+                            },
+                        }
+                    }
+                ),
             (any::<u32>(), any::<u16>(), any::<u8>(), any::<bool>()).prop_map(
                 |(opening_um, effort_cn, sequence, enable)| Message::GripperCommand(
-                    GripperCommandRepr { opening_um, effort_cn, sequence, enable }
+                    GripperCommandRepr {
+                        opening_um,
+                        effort_cn,
+                        sequence,
+                        enable
+                    }
                 )
             ),
             (0u8..3, any::<i32>(), any::<i16>(), any::<u8>(), 0u8..16).prop_map(
                 |(joint, position_lsb, velocity_mrad_s, sequence, status)| Message::JointFeedback {
                     joint,
-                    repr: JointFeedbackRepr { position_lsb, velocity_mrad_s, sequence, status }
+                    repr: JointFeedbackRepr {
+                        position_lsb,
+                        velocity_mrad_s,
+                        sequence,
+                        status
+                    }
                 }
             ),
             (any::<u32>(), any::<u16>(), any::<u8>(), 0u8..16).prop_map(
                 |(opening_um, effort_cn, sequence, status)| Message::GripperFeedback(
-                    GripperFeedbackRepr { opening_um, effort_cn, sequence, status }
+                    GripperFeedbackRepr {
+                        opening_um,
+                        effort_cn,
+                        sequence,
+                        status
+                    }
                 )
             ),
-            (any::<u8>(), state.clone())
-                .prop_map(|(sequence, state)| Message::ControllerHeartbeat(HeartbeatRepr { sequence, state })),
-            (any::<u8>(), state)
-                .prop_map(|(sequence, state)| Message::ArmHeartbeat(HeartbeatRepr { sequence, state })),
-            (prop_oneof![Just(EStopCommand::Stop), Just(EStopCommand::Reset)], source.clone())
+            (any::<u8>(), state.clone()).prop_map(
+                |(sequence, state)| Message::ControllerHeartbeat(HeartbeatRepr { sequence, state })
+            ),
+            (any::<u8>(), state).prop_map(|(sequence, state)| Message::ArmHeartbeat(
+                HeartbeatRepr { sequence, state }
+            )),
+            (
+                prop_oneof![Just(EStopCommand::Stop), Just(EStopCommand::Reset)],
+                source.clone()
+            )
                 .prop_map(|(command, source)| Message::EStop(EStopRepr { command, source })),
             (source, 1u16..=11, any::<u32>()).prop_map(|(source, code, detail)| Message::Fault(
                 FaultRepr {
