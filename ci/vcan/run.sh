@@ -11,6 +11,7 @@
 #     --guest SCRIPT          shell script run in the guest after setup (default: ci/vcan/guest-tests.sh,
 #                             which runs every /tests/* binary); it must print "VCAN-RESULT PASS ..."
 #     --modules "M1 M2"       extra kernel modules to load, with their dependencies (e.g. vivid)
+#     --smp N                 guest CPUs (default 1; 2 gives two processes their own vCPU)
 #     --timeout SECONDS       whole boot+run limit (default 900)
 #     --work DIR              cache of downloaded/extracted packages (default target/vcan-qemu/ARCH)
 #
@@ -30,6 +31,7 @@ DATAS=()
 GUEST=$ROOT/ci/vcan/guest-tests.sh
 TIMEOUT=900
 MODULES=
+SMP=1
 W=
 while [ $# -gt 0 ]; do
   case $1 in
@@ -41,6 +43,7 @@ while [ $# -gt 0 ]; do
     --guest) GUEST=$(realpath -m "$2"); shift 2 ;;
     --timeout) TIMEOUT=$2; shift 2 ;;
     --modules) MODULES=$2; shift 2 ;;
+    --smp) SMP=$2; shift 2 ;;
     --work) W=$2; shift 2 ;;
     -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
     *) echo "vcan: unknown option '$1' (see --help)" >&2; exit 2 ;;
@@ -173,7 +176,7 @@ done
 say "booting $QBIN -accel tcg"
 B0=$(date +%s.%N)
 set +e
-timeout "$TIMEOUT" "$QEMU" "${QARGS[@]}" "${QL[@]}" -accel tcg -smp 1 -m 1024 -nic none -nographic \
+timeout "$TIMEOUT" "$QEMU" "${QARGS[@]}" "${QL[@]}" -accel tcg -smp "$SMP" -m 1024 -nic none -nographic \
   -no-reboot -kernel "groot/boot/vmlinuz-$KVER" -initrd initrd.gz \
   -append "console=$CON quiet panic=-1" </dev/null | tee serial.log |
   awk '/^VCAN-FILE-BEGIN/ { print; skip = 1; next } /^VCAN-FILE-END/ { skip = 0 } !skip'

@@ -29,16 +29,16 @@ const HEARTBEAT_TOLERANCE: f64 = 0.25;
 
 /// What a capture contained and everything wrong with it.
 #[derive(Debug, Default)]
-struct Verdict {
-    frames: usize,
-    commands: usize,
-    controller_heartbeats: usize,
+pub(crate) struct Verdict {
+    pub(crate) frames: usize,
+    pub(crate) commands: usize,
+    pub(crate) controller_heartbeats: usize,
     /// Median and largest gap between controller heartbeats (ms).
-    heartbeat_gap_ms: (f64, f64),
-    problems: Vec<String>,
+    pub(crate) heartbeat_gap_ms: (f64, f64),
+    pub(crate) problems: Vec<String>,
 }
 
-fn check_capture(cfg: &DeviceConfig, capture: &[LogEntry]) -> Verdict {
+pub(crate) fn check_capture(cfg: &DeviceConfig, capture: &[LogEntry]) -> Verdict {
     let mut v = Verdict {
         frames: capture.len(),
         ..Verdict::default()
@@ -146,7 +146,7 @@ fn check_capture(cfg: &DeviceConfig, capture: &[LogEntry]) -> Verdict {
 
 /// Frames of the runtime's own log that candump did not capture (as multisets: a frame logged
 /// twice must be captured twice).
-fn missing_from_capture(runtime_log: &[LogEntry], capture: &[LogEntry]) -> Vec<String> {
+pub(crate) fn missing_from_capture(runtime_log: &[LogEntry], capture: &[LogEntry]) -> Vec<String> {
     // Keyed by the candump text of the frame (id, flags and data).
     let mut seen: HashMap<String, usize> = HashMap::new();
     for e in capture {
@@ -169,7 +169,7 @@ fn missing_from_capture(runtime_log: &[LogEntry], capture: &[LogEntry]) -> Vec<S
 /// Fault case "e-stop frame sent with cansend": within one control period of the first operator
 /// stop, the controller's heartbeats say EStopped and no joint target moves again, until a reset.
 /// Returns the problems found (empty = latched in time).
-fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<String> {
+pub(crate) fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<String> {
     let decoded: Vec<(u64, Message)> = capture
         .iter()
         .filter_map(|e| {
@@ -240,7 +240,10 @@ fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<String> {
 /// Fault case "the firmware stops hearing heartbeats": in every controller-heartbeat gap longer
 /// than `heartbeat_timeout_ms`, the arm's heartbeats from timeout + two heartbeat periods on say
 /// Holding (or a stronger stop). Returns (gaps found, problems).
-fn check_heartbeat_loss_hold(cfg: &DeviceConfig, capture: &[LogEntry]) -> (usize, Vec<String>) {
+pub(crate) fn check_heartbeat_loss_hold(
+    cfg: &DeviceConfig,
+    capture: &[LogEntry],
+) -> (usize, Vec<String>) {
     let hb = |e: &LogEntry| {
         let f = &e.frame;
         match Message::decode(cfg, f.raw_id(), f.is_extended(), f.data()) {
@@ -289,7 +292,7 @@ fn check_heartbeat_loss_hold(cfg: &DeviceConfig, capture: &[LogEntry]) -> (usize
 
 // ----- the checker on hand-made captures ---------------------------------------------------
 
-fn config() -> DeviceConfig {
+pub(crate) fn config() -> DeviceConfig {
     let text = include_str!("../../firmware-config/examples/arm.toml");
     dynamind_firmware_config::load::from_toml_str(text, Path::new("arm.toml")).unwrap()
 }
