@@ -19,7 +19,7 @@
 use crate::can::recorder::Recorder;
 use crate::can::virtual_bus::{Endpoint, VirtualBus};
 use crate::can::{Bus, Frame};
-use crate::control::{ControlLoop, SimClock, percentile_us};
+use crate::control::{ControlLoop, Policy, SimClock, percentile_us};
 use crate::engine::Engine;
 use crate::frames::FrameRing;
 use dynamind_firmware_config::DeviceConfig;
@@ -28,6 +28,7 @@ use dynamind_sim::firmware::Firmware;
 use dynamind_sim::rng::{Rng, derive_seed};
 use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
 use dynamind_sim::world::World;
+use std::cell::RefCell;
 use std::io::Write;
 
 /// What to run.
@@ -192,69 +193,20 @@ pub fn run(
         let instruction = task.instruction(phrasing);
         // One engine for every episode: reset clears its rings, nothing is reloaded.
         engine.reset(&instruction)?;
-        let bus = VirtualBus::new();
-        let mut arm_ep = bus.endpoint();
-        let clock = SimClock::new();
-        let t_base = t_base_us;
-        let stamp_clock = clock.clone();
-        let runtime_ep: Box<dyn Bus + '_> = match candump.as_deref_mut() {
-            Some(out) => Box::new(Recorder::with_clock(
-                bus.endpoint(),
-                out,
-                "vcan0",
-                move || t_base + stamp_clock.get(),
-            )),
-            None => Box::new(bus.endpoint()),
-        };
-        let mut lp = ControlLoop::new(cfg, runtime_ep, &mut *engine);
-        if let Some(out) = trace.as_deref_mut() {
-            lp = lp.with_trace(out);
-        }
-        let mut world = World::new(cfg, &task, seed);
-        let mut firmware = Firmware::new(cfg);
-        let mut ring = FrameRing::new(camera.frame_len());
-        let (mut writer, mut reader) = ring.split();
+        let world = RefCell::new(World::new(cfg, &task, seed));
         let max_ticks = dynamind_sim::env::max_steps(&task);
-        let mut ticks = 0;
-        let mut clk = clock.clone();
-        while ticks < max_ticks && !world.success() {
-            let t = ticks as u64 * period_us;
-            clock_set(&clock, t);
-            firmware.tick(t, &mut world, &mut |id, data| {
-                emit(&mut arm_ep, cfg, id, data)
-            });
-            writer.write::<std::convert::Infallible>(t + 1, |buf| {
-                camera.render(&world, buf);
-                Ok(())
-            })?;
-            // Deadlines run on simulated time (reproducible episodes); latency is wall time.
-            let wall = std::time::Instant::now();
-            let rep = lp.tick(t, &mut clk, &mut reader);
-            report
-                .tick_us
-                .push(u32::try_from(wall.elapsed().as_micros()).unwrap_or(u32::MAX));
-            if let (Some(info), Some(_)) =
-                (crate::control::Policy::info(lp.policy_mut()), rep.verdict)
-            {
-                report
-                    .engine_us
-                    .push(info.frame_us + info.reason_us + info.act_us);
-            }
-            while let Some(f) = arm_ep.recv()? {
-                use embedded_can::Frame as _;
-                firmware.handle_frame(f.raw_id(), f.is_extended(), f.data(), t);
-            }
-            ticks += 1;
-        }
-        let st = *lp.stats();
-        report.late_ticks += st.late_ticks;
-        report.step_clamps += st.step_clamps;
-        report.limit_clamps += st.limit_clamps;
-        report.non_finite_actions += st.non_finite_actions;
-        report.frames_sent += st.frames_sent;
-        report.frames_received += st.frames_received;
-        report.firmware_refused += firmware.stats().refused_commands;
-        drop(lp);
+        let ticks = episode(
+            cfg,
+            &mut *engine,
+            &world,
+            &camera,
+            max_ticks,
+            t_base_us,
+            candump.as_deref_mut(),
+            trace.as_deref_mut(),
+            &mut report,
+        )?;
+        let world = world.into_inner();
         let result = EpisodeResult {
             family,
             task: task.id(),
@@ -269,6 +221,83 @@ pub fn run(
         t_base_us += (max_ticks as u64 + 10) * period_us;
     }
     Ok(report)
+}
+
+/// Runs one episode on `world` with `policy` until success or `max_ticks`; returns the ticks run.
+///
+/// The policy may read the world through the same `RefCell` (e.g. a scripted expert in tests);
+/// the firmware and camera borrow it only outside [`ControlLoop::tick`].
+#[allow(clippy::too_many_arguments)]
+pub fn episode<P: Policy>(
+    cfg: &DeviceConfig,
+    policy: P,
+    world: &RefCell<World>,
+    camera: &Camera,
+    max_ticks: usize,
+    t_base_us: u64,
+    candump: Option<&mut (dyn Write + '_)>,
+    trace: Option<&mut (dyn Write + '_)>,
+    report: &mut DemoReport,
+) -> anyhow::Result<usize> {
+    let period_us = u64::from(cfg.control.period_us());
+    let bus = VirtualBus::new();
+    let mut arm_ep = bus.endpoint();
+    let clock = SimClock::new();
+    let stamp_clock = clock.clone();
+    let runtime_ep: Box<dyn Bus + '_> = match candump {
+        Some(out) => Box::new(Recorder::with_clock(
+            bus.endpoint(),
+            out,
+            "vcan0",
+            move || t_base_us + stamp_clock.get(),
+        )),
+        None => Box::new(bus.endpoint()),
+    };
+    let mut lp = ControlLoop::new(cfg, runtime_ep, policy);
+    if let Some(out) = trace {
+        lp = lp.with_trace(out);
+    }
+    let mut firmware = Firmware::new(cfg);
+    let mut ring = FrameRing::new(camera.frame_len());
+    let (mut writer, mut reader) = ring.split();
+    let mut ticks = 0;
+    let mut clk = clock.clone();
+    while ticks < max_ticks && !world.borrow().success() {
+        let t = ticks as u64 * period_us;
+        clock_set(&clock, t);
+        firmware.tick(t, &mut world.borrow_mut(), &mut |id, data| {
+            emit(&mut arm_ep, cfg, id, data)
+        });
+        writer.write::<std::convert::Infallible>(t + 1, |buf| {
+            camera.render(&world.borrow(), buf);
+            Ok(())
+        })?;
+        // Deadlines run on simulated time (reproducible episodes); latency is wall time.
+        let wall = std::time::Instant::now();
+        let rep = lp.tick(t, &mut clk, &mut reader);
+        report
+            .tick_us
+            .push(u32::try_from(wall.elapsed().as_micros()).unwrap_or(u32::MAX));
+        if let (Some(info), Some(_)) = (lp.policy_mut().info(), rep.verdict) {
+            report
+                .engine_us
+                .push(info.frame_us + info.reason_us + info.act_us);
+        }
+        while let Some(f) = arm_ep.recv()? {
+            use embedded_can::Frame as _;
+            firmware.handle_frame(f.raw_id(), f.is_extended(), f.data(), t);
+        }
+        ticks += 1;
+    }
+    let st = *lp.stats();
+    report.late_ticks += st.late_ticks;
+    report.step_clamps += st.step_clamps;
+    report.limit_clamps += st.limit_clamps;
+    report.non_finite_actions += st.non_finite_actions;
+    report.frames_sent += st.frames_sent;
+    report.frames_received += st.frames_received;
+    report.firmware_refused += firmware.stats().refused_commands;
+    Ok(ticks)
 }
 
 fn clock_set(clock: &SimClock, t: u64) {
