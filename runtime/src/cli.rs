@@ -307,11 +307,21 @@ fn check_cmd(config: &Path) -> anyhow::Result<ExitCode> {
     let mut clock = SimClock::new();
     lp.shutdown(&mut clock);
     drop(lp);
-    println!("first tick ({:?}) would send, then shutdown:", report.mode);
+    println!(
+        "first tick ({:?}): rx = the stand-in arm's feedback, tx = what the runtime sends (then its shutdown):",
+        report.mode
+    );
     let text = String::from_utf8_lossy(&sent);
     for line in text.lines() {
         let entry = recorder::parse_line(line).map_err(|e| anyhow::anyhow!("internal: {e}"))?;
-        println!("  {}  {}", line, describe(&cfg, &entry.frame));
+        use dynamind_firmware_config::config::FrameRole;
+        let dir = match cfg.role_of(entry.frame.raw_id()) {
+            Some(
+                FrameRole::JointFeedback(_) | FrameRole::GripperFeedback | FrameRole::ArmHeartbeat,
+            ) => "rx",
+            _ => "tx",
+        };
+        println!("  {dir} {}  {}", line, describe(&cfg, &entry.frame));
     }
     Ok(ExitCode::SUCCESS)
 }
