@@ -21,7 +21,7 @@ use crate::can::virtual_bus::{Endpoint, VirtualBus};
 use crate::can::{Bus, Frame};
 use crate::control::{ControlLoop, Policy, SimClock, percentile_us};
 use crate::engine::Engine;
-use crate::frames::FrameRing;
+use crate::frames::{FrameRing, FrameSource};
 use dynamind_firmware_config::DeviceConfig;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::firmware::Firmware;
@@ -258,6 +258,10 @@ pub fn episode<P: Policy>(
         lp = lp.with_trace(out);
     }
     let mut firmware = Firmware::new(cfg);
+    let mut source = SimCameraSource {
+        camera: *camera,
+        world,
+    };
     let mut ring = FrameRing::new(camera.frame_len());
     let (mut writer, mut reader) = ring.split();
     let mut ticks = 0;
@@ -268,10 +272,7 @@ pub fn episode<P: Policy>(
         firmware.tick(t, &mut world.borrow_mut(), &mut |id, data| {
             emit(&mut arm_ep, cfg, id, data)
         });
-        writer.write::<std::convert::Infallible>(t + 1, |buf| {
-            camera.render(&world.borrow(), buf);
-            Ok(())
-        })?;
+        writer.write(t + 1, |buf| source.capture(buf).map(|_| ()))?;
         // Deadlines run on simulated time (reproducible episodes); latency is wall time.
         let wall = std::time::Instant::now();
         let rep = lp.tick(t, &mut clk, &mut reader);
@@ -298,6 +299,27 @@ pub fn episode<P: Policy>(
     report.frames_received += st.frames_received;
     report.firmware_refused += firmware.stats().refused_commands;
     Ok(ticks)
+}
+
+/// The sim camera as a [`FrameSource`]: renders the shared world each capture.
+pub struct SimCameraSource<'w> {
+    /// The renderer (the model's image size).
+    pub camera: Camera,
+    /// The world it looks at.
+    pub world: &'w RefCell<World>,
+}
+
+impl FrameSource for SimCameraSource<'_> {
+    fn capture(&mut self, out: &mut [u8]) -> anyhow::Result<bool> {
+        anyhow::ensure!(
+            out.len() == self.camera.frame_len(),
+            "frame buffer has {} bytes, the camera renders {}",
+            out.len(),
+            self.camera.frame_len()
+        );
+        self.camera.render(&self.world.borrow(), out);
+        Ok(true)
+    }
 }
 
 fn clock_set(clock: &SimClock, t: u64) {

@@ -203,8 +203,11 @@ impl FrameReader<'_> {
     }
 }
 
-/// Something that produces camera images (u8 RGB, channel-first `[3, H, W]`).
-pub trait FrameSource: Send {
+/// Something that produces camera images (u8 RGB, channel-first `[3, H, W]`): the sim camera
+/// ([`crate::demo::SimCameraSource`]), a directory of PNG frames ([`PngDirSource`]); a V4L2
+/// camera is its own issue. `dynamind run` moves its source to the capture thread, so it needs
+/// `Send` there; the demo's sim camera is driven in-thread.
+pub trait FrameSource {
     /// Writes the next image into `out` (`3·H·W` bytes); `Ok(false)` at the end of a finite source.
     fn capture(&mut self, out: &mut [u8]) -> anyhow::Result<bool>;
 }
