@@ -40,6 +40,10 @@ pub trait Clock {
     fn now_us(&mut self) -> u64;
     /// Blocks until `t_us` (returns at once if it has passed).
     fn sleep_until_us(&mut self, t_us: u64);
+    /// `t_us` as a real `Instant`, for backends that bound their retries (`None` if simulated).
+    fn instant_at(&self, _t_us: u64) -> Option<Instant> {
+        None
+    }
 }
 
 /// Real monotonic time; sleeps to absolute deadlines so periods do not drift.
@@ -72,6 +76,10 @@ impl Clock for MonotonicClock {
         if t_us > now {
             std::thread::sleep(std::time::Duration::from_micros(t_us - now));
         }
+    }
+    fn instant_at(&self, t_us: u64) -> Option<Instant> {
+        self.origin
+            .checked_add(std::time::Duration::from_micros(t_us))
     }
 }
 
@@ -415,6 +423,7 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         let start = clock.now_us();
         let deadline = scheduled_us + u64::from(self.cfg.control.deadline_budget_us);
         self.stats.ticks += 1;
+        self.bus.set_tick_deadline(clock.instant_at(deadline));
 
         // 1. Everything the bus has for us: decode, then act on it.
         self.receive(start);

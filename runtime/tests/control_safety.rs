@@ -382,3 +382,50 @@ fn shutdown_holds_then_disables() {
     assert_eq!(faults(&sent), vec![FaultCode::Shutdown]);
     assert_eq!(lp.mode(), Mode::ShutDown);
 }
+
+/// Records the deadlines the loop hands to the bus (SocketCAN bounds its ENOBUFS retry by them).
+struct DeadlineBus<B> {
+    inner: B,
+    seen: Vec<Option<std::time::Instant>>,
+}
+
+impl<B: Bus> Bus for DeadlineBus<B> {
+    fn send(&mut self, frame: &Frame) -> Result<(), dynamind_runtime::can::BusError> {
+        self.inner.send(frame)
+    }
+    fn recv(&mut self) -> Result<Option<Frame>, dynamind_runtime::can::BusError> {
+        self.inner.recv()
+    }
+    fn set_tick_deadline(&mut self, deadline: Option<std::time::Instant>) {
+        self.seen.push(deadline);
+    }
+}
+
+#[test]
+fn each_tick_hands_its_real_deadline_to_the_bus() {
+    let cfg = cfg();
+    let bus = VirtualBus::new();
+    let policy = Scripted::new(vec![vec![0.0; 4]], SimClock::new());
+    let mut lp = ControlLoop::new(
+        &cfg,
+        DeadlineBus {
+            inner: bus.endpoint(),
+            seen: Vec::new(),
+        },
+        policy,
+    );
+    let mut ring = dynamind_runtime::frames::FrameRing::new(IMAGE);
+    let (_w, mut r) = ring.split();
+    let before = std::time::Instant::now();
+    let mut clock = dynamind_runtime::control::MonotonicClock::new();
+    lp.tick(0, &mut clock, &mut r);
+    lp.tick(0, &mut SimClock::new(), &mut r);
+    let (bus, _) = lp.into_parts();
+    let budget = std::time::Duration::from_micros(u64::from(cfg.control.deadline_budget_us));
+    let real = bus.seen[0].expect("a real clock gives a real deadline");
+    assert!(
+        real >= before + budget && real <= std::time::Instant::now() + budget,
+        "{real:?}"
+    );
+    assert_eq!(bus.seen[1], None, "simulated time has no real deadline");
+}

@@ -257,6 +257,9 @@ pub trait Bus {
     fn send(&mut self, frame: &Frame) -> Result<(), BusError>;
     /// The next received frame, if one is waiting (non-blocking).
     fn recv(&mut self) -> Result<Option<Frame>, BusError>;
+    /// The control loop's deadline for this tick (`None` on simulated time): a backend with a
+    /// bounded send retry (SocketCAN on ENOBUFS) stops retrying there. Default: ignored.
+    fn set_tick_deadline(&mut self, _deadline: Option<std::time::Instant>) {}
 }
 
 impl<B: Bus + ?Sized> Bus for &mut B {
@@ -266,6 +269,9 @@ impl<B: Bus + ?Sized> Bus for &mut B {
     fn recv(&mut self) -> Result<Option<Frame>, BusError> {
         (**self).recv()
     }
+    fn set_tick_deadline(&mut self, deadline: Option<std::time::Instant>) {
+        (**self).set_tick_deadline(deadline)
+    }
 }
 
 impl<B: Bus + ?Sized> Bus for Box<B> {
@@ -274,6 +280,9 @@ impl<B: Bus + ?Sized> Bus for Box<B> {
     }
     fn recv(&mut self) -> Result<Option<Frame>, BusError> {
         (**self).recv()
+    }
+    fn set_tick_deadline(&mut self, deadline: Option<std::time::Instant>) {
+        (**self).set_tick_deadline(deadline)
     }
 }
 

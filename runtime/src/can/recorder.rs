@@ -122,6 +122,10 @@ impl<B: Bus, W: Write, C: FnMut() -> UnixMicros> Bus for Recorder<B, W, C> {
         Ok(())
     }
 
+    fn set_tick_deadline(&mut self, deadline: Option<std::time::Instant>) {
+        self.inner.set_tick_deadline(deadline);
+    }
+
     fn recv(&mut self) -> Result<Option<Frame>, BusError> {
         let f = self.inner.recv()?;
         if let Some(frame) = &f {
