@@ -166,3 +166,36 @@ fn steady_state_ticks_make_no_allocations_of_their_own() {
         lp.stats()
     );
 }
+
+#[test]
+fn committed_demo_bundles_make_no_allocations_of_their_own_per_tick() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("bundles");
+    for name in ["demo-int8", "demo-fp32"] {
+        let mut engine = Engine::load(&root.join(name)).unwrap();
+        engine.reset("put the red block in the bin").unwrap();
+        let image: Vec<u8> = (0..engine.image_len())
+            .map(|i| (i * 7 % 251) as u8)
+            .collect();
+        let spec = engine.spec().clone();
+        let warm = usize::from(spec.context)
+            .max(usize::from(spec.max_windows) * usize::from(spec.window))
+            + 2;
+        for _ in 0..warm {
+            engine.step(&image).unwrap();
+        }
+        let ticks = 64u64;
+        let ((), own, tract) = count(|| {
+            for _ in 0..ticks {
+                engine.step(&image).unwrap();
+            }
+        });
+        println!(
+            "{name}: Engine::step, {ticks} steady-state ticks: own allocations {own}, tract allocations {tract} ({:.1}/tick)",
+            tract as f64 / ticks as f64
+        );
+        assert_eq!(
+            own, 0,
+            "{name}: the engine allocated {own} times in {ticks} ticks"
+        );
+    }
+}
