@@ -28,4 +28,9 @@ nice -n 10 target/debug/dynamind-export --run "$RUN" --out runtime/bundles/demo-
   --precision int8 --calibration "$DATA"
 nice -n 10 target/debug/dynamind-export --run "$RUN" --out runtime/bundles/demo-fp32 \
   --precision fp32
-du -sh runtime/bundles/demo-int8 runtime/bundles/demo-fp32
+# The trainer's golden for exactly this model travels with the bundles, so the runtime's parity
+# test (runtime/tests/demo_bundle.rs) never compares a bundle with a newer run's golden.
+cp "$RUN/golden.safetensors" runtime/bundles/golden.safetensors
+(cd "$RUN" && sha256sum model.safetensors golden.safetensors spec.json) > runtime/bundles/SOURCE
+echo "run: $RUN" >> runtime/bundles/SOURCE
+du -sh runtime/bundles/demo-int8 runtime/bundles/demo-fp32 runtime/bundles/golden.safetensors

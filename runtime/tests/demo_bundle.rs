@@ -1,4 +1,5 @@
-//! The committed demo bundles against the trainer's own golden file (runs/demo, burn's forward):
+//! The committed demo bundles against the trainer's own golden file (burn's forward, copied from
+//! runs/demo into runtime/bundles/ when the bundles were made):
 //! the engine's actions on the golden episodes match within 1e-4 (fp32) and within the exporter's
 //! int8 gate (int8). Both bundles and runs/demo are committed; a missing one is a failure, not a
 //! skip (regenerate with scripts/make-demo-bundle.sh).
@@ -22,7 +23,9 @@ fn max_error(bundle: &Path) -> (Precision, f32, f32) {
         "{} missing: run scripts/make-demo-bundle.sh",
         bundle.display()
     );
-    let episodes = common::golden(&repo().join("runs/demo"));
+    // The trainer's golden for the model these bundles were exported from (copied beside them by
+    // scripts/make-demo-bundle.sh), so a newer runs/demo cannot make this compare mismatched files.
+    let episodes = common::golden_file(&repo().join("runtime/bundles/golden.safetensors"));
     let mut engine = Engine::load(bundle).unwrap();
     let a = engine.action_dim();
     let (mut worst, mut grip_agree, mut n) = (0.0f32, 0usize, 0usize);

@@ -47,7 +47,12 @@ pub struct Episode {
 
 /// Reads every episode of `run/golden.safetensors`.
 pub fn golden(run: &Path) -> Vec<Episode> {
-    let bytes = std::fs::read(run.join("golden.safetensors")).unwrap();
+    golden_file(&run.join("golden.safetensors"))
+}
+
+/// Reads every episode of a golden file.
+pub fn golden_file(path: &Path) -> Vec<Episode> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
     let meta = meta.metadata().clone().unwrap_or_default();
     let st = SafeTensors::deserialize(&bytes).unwrap();
