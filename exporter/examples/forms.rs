@@ -15,7 +15,7 @@ fn main() -> anyhow::Result<()> {
     let d = LinearForm::DynamicInt8;
     let variants: Vec<(&str, Forms)> = vec![
         ("fp32", f),
-        ("int8 default (all but scorer)", Forms::INT8),
+        ("int8 default", Forms::INT8),
         ("all int8", Forms::ALL_INT8),
         (
             "conv QLinearConv + fc static MMI",
@@ -43,11 +43,26 @@ fn main() -> anyhow::Result<()> {
             },
         ),
         (
-            "projections+heads dynamic int8 only",
+            "reasoner instr_proj + head dynamic int8 only",
             Forms {
                 projections: d,
                 ..f
             },
+        ),
+        (
+            "actor goal/frame proj dynamic int8 only",
+            Forms { actor_proj: d, ..f },
+        ),
+        (
+            "int8 default but actor goal/frame proj int8",
+            Forms {
+                actor_proj: d,
+                ..Forms::INT8
+            },
+        ),
+        (
+            "action_proj + actor head dynamic int8 only",
+            Forms { action_io: d, ..f },
         ),
         (
             "all linears weight-only (f32 compute)",
@@ -58,6 +73,8 @@ fn main() -> anyhow::Result<()> {
                 attention: LinearForm::WeightOnly,
                 feed_forward: LinearForm::WeightOnly,
                 projections: LinearForm::WeightOnly,
+                actor_proj: LinearForm::WeightOnly,
+                action_io: LinearForm::WeightOnly,
             },
         ),
     ];

@@ -431,15 +431,14 @@ pub fn act(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
     let frames = g.b.input(&inputs[1]);
     let actions = g.b.input(&inputs[2]);
     let mask = g.b.input(&inputs[3]);
-    let pf = forms.projections;
-    let gp = g.linear(&goal, "actor.goal_proj", pf);
+    let gp = g.linear(&goal, "actor.goal_proj", forms.actor_proj);
     let fr = g.b.reshape(&frames, &[l_i, d_i]);
     let ac = g.b.reshape(&actions, &[l_i, a as i64]);
     let ts =
         g.b.weight_f32("actor.timestep", &[l, d], &w.get("actor.timestep").data);
-    let f = g.linear(&fr, "actor.frame_proj", pf);
+    let f = g.linear(&fr, "actor.frame_proj", forms.actor_proj);
     let f = g.b.op("Add", &[&f, &ts], vec![]);
-    let u = g.linear(&ac, "actor.action_proj", pf);
+    let u = g.linear(&ac, "actor.action_proj", forms.action_io);
     let u = g.b.op("Add", &[&u, &ts], vec![]);
     let f3 = g.b.reshape(&f, &[l_i, 1, d_i]);
     let u3 = g.b.reshape(&u, &[l_i, 1, d_i]);
@@ -467,7 +466,7 @@ pub fn act(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
     let sel = g.b.op("MatMul", &[&sel, &sc], vec![]);
     let tok = g.b.op("MatMul", &[&sel, &s], vec![]);
     let y = g.layer_norm(&tok, "actor.ln_f");
-    let y = g.linear(&y, "actor.head", pf);
+    let y = g.linear(&y, "actor.head", forms.action_io);
     g.b.op_to("Identity", &[&y], &outputs[0].name, vec![]);
     g.b.output(&outputs[0]);
     g.finish(GraphRole::Act)

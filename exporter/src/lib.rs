@@ -28,8 +28,9 @@
 //! |---|---|---|
 //! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
 //! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
-//! | other linears (projections, q/k/v/o, cross v/o, feed-forward, heads) | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels without calibration of the transformer activations; needed for size (below) |
-//! | FrameScorer (2 tiny layers, 1.3% of the weights) | f32 | quantising it adds 2 quantiser ops per frame (+20 to +100 µs measured, noisy) for 23 KB |
+//! | attention q/k/v/o + cross v/o, feed-forward, reasoner instr_proj + head | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels, no calibration needed for transformer activations; these are most of the transformer weights, so the ≥ 3× size target needs them |
+//! | actor goal/frame projections | f32 | alone they gave 6.7e-2 of the trained demo's action error (their per-tensor activation scale is set by outlier features); in f32 the act error drops 6.5e-2 → 1.6e-2 and the bundle stays 3.1× smaller |
+//! | FrameScorer, actor action_proj/head (1.3% and 0.4% of the weights) | f32 | quantiser ops cost more than the few KB they save; the action layers add 1.7e-2 error straight onto the action |
 //! | LayerNorm, Softmax, attention scores, residual adds, mask selection | f32 | Softmax/LayerNorm must never sit between Q/DQ in tract 0.23.10 |
 //!
 //! Weights are u8 with zero point 128 (symmetric ±127) and one f32 scale per output channel;
@@ -37,55 +38,53 @@
 //! 0.23.10 accepts for QLinearConv and MatMulInteger (mixed u8/s8 convs fail to load).
 //!
 //! ## Measured (2026-12-13, this 2-core x86 build machine shared with four other builds, load
-//! 2–5, single-threaded tract, dev profile = dependencies at opt-level 2)
+//! 2–9, single-threaded tract, dev profile = dependencies at opt-level 2)
 //!
-//! Random-weight demo-sized model (`fixture::demo_spec`: D = 128, 64×64, convs 16/32/64/64,
-//! K = 16, L = 8, 1 layer, ff 256), tract median of 500 runs and max abs error vs the reference
-//! golden, one layer kind switched at a time
-//! (`cargo run -p dynamind-exporter --example random_run -- /tmp/exp/runs/demo demo 1` then
-//! `cargo run -p dynamind-exporter --example forms -- /tmp/exp/runs/demo 500`):
+//! Per layer kind, on the trained `runs/demo` (D = 128, 64×64, convs 16/32/64/64, K = 16, L = 8,
+//! 800 steps): tract median of 300 runs and max abs error vs the trainer's golden, one layer kind
+//! switched to int8 at a time (`cargo run -p dynamind-exporter --example forms -- runs/demo 300`;
+//! calibration on the golden frames; timings vary ±20% with the machine's load):
 //!
 //! | forms | frame µs | reason µs | act µs | frame err (emb) | reason err | act err | KB |
 //! |---|---|---|---|---|---|---|---|
-//! | fp32 | 635 | 327 | 503 | 3.0e-7 | 1.7e-6 | 1.2e-6 | 2551 |
-//! | **int8 default (all but scorer)** | 1244 | 1058 | 815 | 3.7e-3 | 6.1e-2 | 3.7e-2 | 721 |
-//! | all int8 | 1491 | 675 | 793 | 3.7e-3 | 6.1e-2 | 3.7e-2 | 697 |
-//! | conv QLinearConv + fc static MatMulInteger | 1265 | 348 | 416 | 3.7e-3 | 1.7e-6 | 1.2e-6 | 1855 |
-//! | conv QLinearConv, fc f32 | 1212 | 321 | 352 | 3.4e-3 | 1.7e-6 | 1.2e-6 | 2238 |
-//! | encoder fc dynamic int8 only | 638 | 291 | 334 | 2.2e-3 | 1.7e-6 | 1.2e-6 | 2168 |
-//! | scorer dynamic int8 only | 654 | 276 | 323 | 3.0e-7 | 1.7e-6 | 1.2e-6 | 2528 |
-//! | attention dynamic int8 only | 592 | 601 | 815 | 3.0e-7 | 4.5e-2 | 2.5e-2 | 1986 |
-//! | feed-forward dynamic int8 only | 589 | 466 | 479 | 3.0e-7 | 2.4e-2 | 1.1e-2 | 2171 |
-//! | projections+heads dynamic int8 only | 609 | 332 | 468 | 3.0e-7 | 2.9e-2 | 2.3e-2 | 2361 |
-//! | all linears weight-only (u8 + DequantizeLinear, f32 compute) | 588 | 298 | 330 | 2.0e-3 | 2.8e-2 | 1.5e-2 | 1007 |
+//! | fp32 | 607 | 337 | 506 | 7.5e-8 | 4.5e-7 | 3.3e-6 | 2551 |
+//! | **int8 default** ([`quant::Forms::INT8`]) | 1178 | 683 | 675 | 1.7e-3 | 1.7e-2 | 1.6e-2 | 816 |
+//! | all int8 | 1250 | 679 | 799 | 1.7e-3 | 1.7e-2 | 6.5e-2 | 697 |
+//! | conv QLinearConv + fc static MatMulInteger | 1124 | 271 | 315 | 1.7e-3 | 4.5e-7 | 3.3e-6 | 1855 |
+//! | conv QLinearConv, fc f32 | 1138 | 278 | 316 | 1.8e-3 | 4.5e-7 | 3.3e-6 | 2238 |
+//! | encoder fc dynamic int8 only | 589 | 275 | 313 | 6.0e-4 | 4.5e-7 | 3.3e-6 | 2168 |
+//! | scorer dynamic int8 only | 618 | 284 | 333 | 7.5e-8 | 4.5e-7 | 3.3e-6 | 2528 |
+//! | attention dynamic int8 only | 563 | 489 | 528 | 7.5e-8 | 4.2e-3 | 2.1e-2 | 1986 |
+//! | feed-forward dynamic int8 only | 577 | 386 | 446 | 7.5e-8 | 2.9e-3 | 7.4e-3 | 2171 |
+//! | reasoner instr_proj + head dynamic int8 only | 618 | 327 | 318 | 7.5e-8 | 1.6e-2 | 3.3e-6 | 2457 |
+//! | actor goal/frame proj dynamic int8 only | 557 | 277 | 390 | 7.5e-8 | 4.5e-7 | 6.7e-2 | 2457 |
+//! | action_proj + actor head dynamic int8 only | 587 | 283 | 397 | 7.5e-8 | 4.5e-7 | 1.7e-2 | 2549 |
+//! | all linears weight-only (u8 + DequantizeLinear, f32 compute) | 594 | 277 | 315 | 5.2e-4 | 6.4e-3 | 1.1e-2 | 1007 |
 //!
-//! criterion (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, same machine,
-//! heavier load): frame 1.12 ms fp32 / 2.17 ms int8, reason 646 µs / 1.01 ms, act 598 µs /
-//! 1.45 ms.
-//!
-//! Trained models, fp32 vs int8 (`dynamind-export --run R --out B --precision P [--calibration
-//! D] --latency-runs 100|200`, debug build, same machine; max abs error vs the trainer's golden
-//! over all its cases, tract median):
+//! The bundles, fp32 vs int8 (`dynamind-export --run R --out B --precision P [--calibration D]
+//! --latency-runs 200`, max abs error vs the trainer's golden over all its cases):
 //!
 //! | run | graph | fp32 err | int8 err | fp32 µs | int8 µs | fp32 KB | int8 KB |
 //! |---|---|---|---|---|---|---|---|
-//! | `runs/demo` (D = 128, 800 steps), 158 cases, int8 calibrated on `data/demo` | frame | 7.5e-8 | 1.9e-3 | 607 | 1171 | 966 | 270 |
+//! | `runs/demo`, 158 cases, int8 calibrated on `data/demo` | frame | 7.5e-8 | 1.9e-3 | 607 | 1185 | 966 | 270 |
 //! | | reason | 4.5e-7 | 1.7e-2 | 300 | 670 | 791 | 224 |
-//! | | act | 3.3e-6 | 6.5e-2 (gripper 100%) | 349 | 808 | 793 | 225 |
-//! | | total | | | | | 2551 | 721 (3.54×) |
-//! | tiny (D = 32), 2000 steps, 187 cases, calibrated on sim frames | frame | 3.6e-7 | 5.0e-3 | 69 | 184 | 141 | 38 |
-//! | | reason | 2.6e-7 | 1.5e-2 | 92 | 302 | 55 | 25 |
-//! | | act | 1.9e-6 | 8.3e-2 (gripper 100%) | 125 | 529 | 58 | 28 |
+//! | | act | 3.3e-6 | 1.6e-2 (gripper 100%) | 349 | 735 | 793 | 321 |
+//! | | total | | | | | 2551 | 816 (3.13×) |
+//! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
+//! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
+//! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |
+//!
+//! criterion
+//! (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, random-weight demo-sized
+//! model, heavier load): frame 1.12 ms fp32 / 2.17 ms int8, reason 646 µs / 1.01 ms, act
+//! 598 µs / 1.45 ms.
 //!
 //! Reading: on x86 at batch 1 every int8 form is slower than tract's fp32 (the QLinearConv
-//! chain doubles the frame graph; dynamic quantisation adds 150–300 µs per transformer), as the
+//! chain doubles the frame graph; dynamic quantisation adds 100–250 µs per transformer), as the
 //! design notes predicted; the weight-only form keeps fp32 speed but computes in f32, so it is
-//! not what `--precision int8` means. The ≥ 3× size target needs the attention and
-//! feed-forward weights in int8 (they are most of the transformer weights): with attention in
-//! f32 the bundle is only ~2× smaller. So `int8` = every conv and linear layer in int8 compute
-//! except the scorer ([`quant::Forms::INT8`]); on x86 the fp32 bundle is the faster one, and the
-//! int8 bundle is the small one (3.5× smaller), whose speed on the ARM box (NEON int8 kernels)
-//! must be measured there — emulated timings mean nothing.
+//! not what `--precision int8` means. On x86 the fp32 bundle is the faster one and the int8
+//! bundle the small one; int8 speed on the ARM box (NEON int8 kernels) must be measured there —
+//! emulated timings mean nothing.
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 

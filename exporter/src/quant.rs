@@ -41,8 +41,12 @@ pub struct Forms {
     pub attention: LinearForm,
     /// Feed-forward layers.
     pub feed_forward: LinearForm,
-    /// Input projections and heads.
+    /// The reasoner's D×D instruction projection and head.
     pub projections: LinearForm,
+    /// The actor's D×D goal and frame projections (their inputs carry outlier features).
+    pub actor_proj: LinearForm,
+    /// The layers on the action vector (`actor.action_proj` `[A, D]`, `actor.head` `[D, A]`).
+    pub action_io: LinearForm,
 }
 
 impl Forms {
@@ -54,6 +58,8 @@ impl Forms {
         attention: LinearForm::Float,
         feed_forward: LinearForm::Float,
         projections: LinearForm::Float,
+        actor_proj: LinearForm::Float,
+        action_io: LinearForm::Float,
     };
 
     /// Every conv and linear layer in int8 compute.
@@ -64,13 +70,19 @@ impl Forms {
         attention: LinearForm::DynamicInt8,
         feed_forward: LinearForm::DynamicInt8,
         projections: LinearForm::DynamicInt8,
+        actor_proj: LinearForm::DynamicInt8,
+        action_io: LinearForm::DynamicInt8,
     };
 
     /// The int8 bundle's forms, chosen by measurement (crate docs): every conv and linear layer
-    /// in int8 compute except the FrameScorer, whose two tiny layers cost more in quantisation ops
-    /// than they save (+~100 µs per frame for 1% of the weights).
+    /// in int8 compute except the FrameScorer and the layers on the action vector (tiny: 1.3% and
+    /// 0.4% of the weights, more quantiser cost and error than saving) and the actor's goal/frame
+    /// projections (alone they gave 6.7e-2 of the trained demo's action error; in f32 the act
+    /// error halves and the bundle stays 3.1x smaller).
     pub const INT8: Forms = Forms {
         scorer: LinearForm::Float,
+        action_io: LinearForm::Float,
+        actor_proj: LinearForm::Float,
         ..Forms::ALL_INT8
     };
 
