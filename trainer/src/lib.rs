@@ -17,6 +17,10 @@
 //!   reasoner's output at token `n_h` (its guess of window `n_h + 1`); the ground-truth alternative
 //!   is that window's actual fused feature `h_{n_h+1}`. The probability of the ground truth decays
 //!   linearly from `hybrid.start_prob` to `hybrid.end_prob` over `hybrid.decay_steps`.
+//! - **Action history** (not in the paper): behaviour cloning with past actions as input learns to
+//!   extrapolate them and ignore the camera ("copycat"); our first demo model did exactly that and
+//!   failed closed loop. Training therefore zeroes a tick's whole action history with probability
+//!   `action_dropout` (0.5) and adds `action_noise_rad` (0.1 rad) Gaussian noise otherwise.
 //! - **Masks**: both transformers are causal and their inputs left-aligned, so the padding masks of
 //!   the graphs only select which output to read; padded slots never reach a valid output.
 #![deny(unsafe_code)]
