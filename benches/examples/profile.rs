@@ -4,6 +4,9 @@
 //! tract/ORT gap comes from.
 //!
 //! `cargo run --release -p dynamind-benches --example profile -- BUNDLE [runs]`
+//!
+//! Given a single `.onnx` file instead of a bundle (fixed-shape f32 inputs), it profiles that
+//! graph alone — for trying an op form before proposing it to the exporter.
 
 use anyhow::{Context as _, bail};
 use dynamind_firmware_config::model::{DType, GraphRole, Manifest};
@@ -25,6 +28,9 @@ fn main() -> anyhow::Result<()> {
         .context("runs must be a number")?
         .unwrap_or(200);
     let bundle = Path::new(&bundle);
+    if bundle.extension().is_some_and(|e| e == "onnx") {
+        return profile_file(bundle, runs);
+    }
     let manifest = Manifest::read(bundle).with_context(|| bundle.display().to_string())?;
     println!(
         "bundle {} ({:?}), {runs} runs per graph",
@@ -57,6 +63,37 @@ fn main() -> anyhow::Result<()> {
             )?;
             inputs.push(t.into_tvalue());
         }
+        profile(&entry.file, model, inputs, runs)?;
+    }
+    Ok(())
+}
+
+/// One stand-alone graph with f32 inputs of the shapes it declares.
+fn profile_file(file: &Path, runs: usize) -> anyhow::Result<()> {
+    let model = tract_onnx::onnx().model_for_path(file)?;
+    let mut inputs = TVec::new();
+    for i in 0..model.inputs.len() {
+        let fact = model.input_fact(i)?;
+        let shape: Vec<usize> = fact
+            .shape
+            .as_concrete_finite()?
+            .context("input shape must be fixed")?
+            .to_vec();
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|k| ((k % 97) as f32 / 9.7) - 5.0).collect();
+        inputs.push(Tensor::from_shape(&shape, &v)?.into_tvalue());
+    }
+    profile(&file.display().to_string(), model, inputs, runs)
+}
+
+/// Times every node of `model` over `runs` runs and prints the per-op and top-node tables.
+fn profile(
+    name: &str,
+    model: InferenceModel,
+    inputs: TVec<TValue>,
+    runs: usize,
+) -> anyhow::Result<()> {
+    {
         let plan = model.into_optimized()?.into_runnable()?;
         let mut state = TypedSimpleState::new(&plan)?;
         // Warm-up, then time every node's eval.
@@ -95,7 +132,7 @@ fn main() -> anyhow::Result<()> {
         let total: f64 = nodes.iter().map(|n| n.2).sum();
         println!(
             "\n{} graph: {:.0} µs per run (mean wall), {:.0} µs = sum of node medians, {} nodes",
-            entry.file,
+            name,
             wall,
             total,
             plan.model().nodes().len()

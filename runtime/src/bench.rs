@@ -589,7 +589,10 @@ pub fn format_report(reports: &[BundleReport]) -> String {
             let t = &r.tract;
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} ({}) | {} | {} | {} | {} | {} | {} | {} |",
+                Path::new(&r.bundle)
+                    .file_name()
+                    .map_or(r.bundle.clone(), |n| n.to_string_lossy().into_owned()),
                 r.precision,
                 ratio(t.frame.p50_us, o.frame.p50_us),
                 ratio(t.reason.p50_us, o.reason.p50_us),
