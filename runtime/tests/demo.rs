@@ -182,3 +182,32 @@ fn replay_decodes_a_log_and_flags_undecodable_frames() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("line 2"), "{err}");
 }
+
+#[test]
+fn demo_episode_layout_matches_the_trainers_eval() {
+    // runs/demo/eval.json is what `dynamind-train eval` wrote; the demo must run the same tasks for
+    // the same seed, or "demo success vs trainer eval" compares different worlds.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../runs/demo/eval.json");
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(eval["held_out_phrasings"], false);
+    let seed = eval["seed"].as_u64().unwrap();
+    let n = eval["episodes_per_family"].as_u64().unwrap() as usize;
+    for fam in eval["families"].as_array().unwrap() {
+        let family: TaskFamily = fam["family"].as_str().unwrap().parse().unwrap();
+        let opts = DemoOptions {
+            episodes_per_task: n,
+            seed,
+            families: vec![family],
+        };
+        let total: usize = demo::episodes(&opts)
+            .iter()
+            .map(|e| e.1.subtasks.len())
+            .sum();
+        assert_eq!(
+            total as u64,
+            fam["subtasks_total"].as_u64().unwrap(),
+            "{family:?}"
+        );
+    }
+}
