@@ -74,6 +74,12 @@
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |
 //!
+//! End to end (each bundle run tick by tick over the golden episodes, its own embeddings,
+//! dynamics and actions fed back through the rings as the runtime does; `cargo run -p
+//! dynamind-exporter --example end_to_end -- runs/demo BUNDLE`, 2 episodes, 70 ticks): fp32
+//! 7.9e-6 rad max joint-target error; int8 0.226 rad (the earlier all-but-scorer forms: 0.372 rad,
+//! the runtime's committed `demo-int8` measures the same); gripper agreement 100% for all.
+//!
 //! criterion
 //! (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, random-weight demo-sized
 //! model, heavier load): frame 1.12 ms fp32 / 2.17 ms int8, reason 646 µs / 1.01 ms, act

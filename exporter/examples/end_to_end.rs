@@ -1,0 +1,146 @@
+//! Run a bundle tick by tick over a run's golden episodes (images + instruction text), feeding its
+//! own outputs back through the rings as the runtime does, and report the action error vs the
+//! golden `act.action`: `cargo run -p dynamind-exporter --example end_to_end -- RUN BUNDLE`.
+//! Per-graph gates see golden inputs; this shows how int8 error compounds through the rings.
+
+use anyhow::{Context, bail};
+use dynamind_exporter::check;
+use dynamind_exporter::golden::{Case, Value};
+use dynamind_firmware_config::instruction;
+use dynamind_firmware_config::model::{FUSION_EPS, GraphRole, Manifest, Variant};
+use safetensors::SafeTensors;
+use std::collections::{HashMap, VecDeque};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() != 2 {
+        bail!("usage: end_to_end RUN_DIR BUNDLE_DIR");
+    }
+    let (run, bundle) = (
+        std::path::Path::new(&args[0]),
+        std::path::Path::new(&args[1]),
+    );
+    let m = Manifest::read(bundle)?;
+    let spec = m.spec.clone();
+    let mut plans = HashMap::new();
+    for g in &m.graphs {
+        plans.insert(
+            g.role,
+            check::load(g.role, &std::fs::read(bundle.join(&g.file))?)?,
+        );
+    }
+    let bytes = std::fs::read(run.join("golden.safetensors"))?;
+    let st = SafeTensors::deserialize(&bytes)?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes)?;
+    let meta = meta.metadata().clone().context("golden has no metadata")?;
+    let episodes: usize = meta.get("episodes").context("episodes")?.parse()?;
+    let (d, k, l, c) = (
+        usize::from(spec.embed_dim),
+        usize::from(spec.max_windows),
+        usize::from(spec.context),
+        usize::from(spec.window),
+    );
+    let a = spec.action_dim();
+    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let (mut worst, mut agree, mut ticks) = (0f32, 0usize, 0usize);
+    for e in 0..episodes {
+        let text = meta
+            .get(&format!("ep{e}.instruction"))
+            .context("instruction")?;
+        let mut q = vec![0f32; d];
+        instruction::encode(text, &mut q);
+        let images = st.tensor(&format!("ep{e}.frame.image"))?;
+        let want =
+            dynamind_exporter::weights::f32_values(st.tensor(&format!("ep{e}.act.action"))?.data());
+        let t_n = images.shape()[0];
+        let (mut frames, mut acts, mut dyns) = (
+            VecDeque::new(),
+            VecDeque::<Vec<f32>>::new(),
+            VecDeque::new(),
+        );
+        let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
+        let mut goal = match spec.variant {
+            Variant::LanguageGoal => q.clone(),
+            _ => vec![0f32; d],
+        };
+        for t in 0..t_n {
+            let img = images.data()[t * px..(t + 1) * px].to_vec();
+            let fc = Case {
+                inputs: vec![Value::U8(img)],
+                outputs: vec![],
+            };
+            let out = check::run(&plans[&GraphRole::Frame], &spec, GraphRole::Frame, &fc)?;
+            let (emb, w) = (out[0].clone(), out[1][0]);
+            if frames.len() == l {
+                frames.pop_front();
+                acts.pop_front();
+            }
+            frames.push_back(emb.clone());
+            acts.push_back(vec![0.0; a]);
+            for i in 0..d {
+                s_e[i] += w * emb[i];
+            }
+            s_w += w;
+            n += 1;
+            let mut closed = false;
+            if n == c {
+                if dyns.len() == k {
+                    dyns.pop_front();
+                }
+                dyns.push_back(
+                    s_e.iter()
+                        .map(|v| v / s_w.max(FUSION_EPS))
+                        .collect::<Vec<f32>>(),
+                );
+                s_e.iter_mut().for_each(|v| *v = 0.0);
+                (s_w, n, closed) = (0.0, 0, true);
+            }
+            if spec.variant == Variant::Dynamind && (t == 0 || closed) {
+                let mut dy = vec![0f32; k * d];
+                let mut mk = vec![0f32; k];
+                for (i, h) in dyns.iter().enumerate() {
+                    dy[i * d..(i + 1) * d].copy_from_slice(h);
+                    mk[i] = 1.0;
+                }
+                let rc = Case {
+                    inputs: vec![Value::F32(q.clone()), Value::F32(dy), Value::F32(mk)],
+                    outputs: vec![],
+                };
+                goal = check::run(&plans[&GraphRole::Reason], &spec, GraphRole::Reason, &rc)?
+                    .remove(0);
+            }
+            let (mut fr, mut ac, mut mk) = (vec![0f32; l * d], vec![0f32; l * a], vec![0f32; l]);
+            for (i, (f, av)) in frames.iter().zip(&acts).enumerate() {
+                fr[i * d..(i + 1) * d].copy_from_slice(f);
+                ac[i * a..(i + 1) * a].copy_from_slice(av);
+                mk[i] = 1.0;
+            }
+            let ac_case = Case {
+                inputs: vec![
+                    Value::F32(goal.clone()),
+                    Value::F32(fr),
+                    Value::F32(ac),
+                    Value::F32(mk),
+                ],
+                outputs: vec![],
+            };
+            let action =
+                check::run(&plans[&GraphRole::Act], &spec, GraphRole::Act, &ac_case)?.remove(0);
+            let w_t = &want[t * a..(t + 1) * a];
+            for j in 0..a - 1 {
+                worst = worst.max((action[j] - w_t[j]).abs());
+            }
+            agree += usize::from((action[a - 1] > 0.0) == (w_t[a - 1] > 0.0));
+            ticks += 1;
+            let mut fed = action.clone();
+            fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
+            *acts.back_mut().context("ring")? = fed;
+        }
+    }
+    println!(
+        "{:?} bundle, {episodes} episodes, {ticks} ticks: max abs joint-target error {worst:.3e} rad, gripper agreement {:.1}%",
+        m.precision,
+        100.0 * agree as f32 / ticks.max(1) as f32
+    );
+    Ok(())
+}
