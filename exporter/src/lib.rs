@@ -79,6 +79,8 @@
 //! dynamind-exporter --example end_to_end -- runs/demo BUNDLE`, 2 episodes, 70 ticks): fp32
 //! 7.9e-6 rad max joint-target error; int8 0.226 rad (the earlier all-but-scorer forms: 0.372 rad,
 //! the runtime's committed `demo-int8` measures the same); gripper agreement 100% for all.
+//! No single graph dominates: swapping one int8 graph for its fp32 one gives 0.194 (frame),
+//! 0.194 (reason), 0.136 rad (act).
 //!
 //! criterion
 //! (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, random-weight demo-sized
