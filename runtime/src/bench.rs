@@ -877,6 +877,22 @@ mod tests {
         );
     }
 
+    #[test]
+    fn an_unusable_ort_lib_is_refused_naming_the_path() {
+        let e = match Peer::new(Path::new("/nonexistent/libonnxruntime.so")) {
+            Ok(_) => panic!("a missing library was accepted"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(e.contains("/nonexistent/libonnxruntime.so"), "{e}");
+        // Without the feature the message says how to rebuild; with it, how to install.
+        let hint = if cfg!(feature = "ort-peer") {
+            "install-onnxruntime.sh"
+        } else {
+            "--features ort-peer"
+        };
+        assert!(e.contains(hint), "{e}");
+    }
+
     /// Needs ORT_DYLIB_PATH (scripts/install-onnxruntime.sh prints it); .ci/run sets it.
     #[cfg(feature = "ort-peer")]
     #[test]
