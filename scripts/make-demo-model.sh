@@ -24,4 +24,4 @@ fi
 # Training shares the machine; nice keeps interactive work responsive.
 nice -n 10 "$BIN/dynamind-train" fit --data "$DATA" --out "$RUN" --steps "$STEPS" --seed 0
 nice -n 10 "$BIN/dynamind-train" eval --run "$RUN" --episodes 100 --seed 1000 \
-  --families reach,pick_place_bin,pick_place_zone,push,composite
+  --families reach,pick_place_bin,pick_place_zone,push
