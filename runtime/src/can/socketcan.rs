@@ -5,7 +5,7 @@
 //!   interface whose MTU is classic is refused at open, not discovered on the first send;
 //! - non-blocking I/O: [`Bus::recv`] never waits, [`Bus::send`] waits at most the bounded TX
 //!   retry (ENOBUFS: the kernel's TX queue is full and the socketcan crate does not retry), cut
-//!   short by the tick deadline the loop sets with [`SocketCanBus::set_tick_deadline`]; a frame
+//!   short by the tick deadline the loop sets with [`Bus::set_tick_deadline`]; a frame
 //!   that still does not fit is counted in [`BusStats::tx_dropped`] and reported as
 //!   [`BusErrorKind::TxQueueFull`], so the loop holds instead of losing it silently;
 //! - kernel filters for exactly the identifiers this node consumes (other traffic never wakes us);
@@ -237,11 +237,6 @@ impl SocketCanBus {
         self.link_down || self.sock.is_none()
     }
 
-    /// Bound TX retries of the current tick by `deadline` (the loop sets it once per tick).
-    pub fn set_tick_deadline(&mut self, deadline: Option<Instant>) {
-        self.tick_deadline = deadline;
-    }
-
     /// The socket, reopening it if the interface had disappeared.
     fn sock(&mut self) -> Result<&Sock, BusError> {
         if self.sock.is_none() {
@@ -337,6 +332,12 @@ fn write_once(sock: &Sock, frame: &Frame) -> io::Result<()> {
 }
 
 impl Bus for SocketCanBus {
+    /// Bound TX retries of the current tick by `deadline` (the loop sets it once per tick through
+    /// the trait, so this must be the trait method, not an inherent one the loop never sees).
+    fn set_tick_deadline(&mut self, deadline: Option<Instant>) {
+        self.tick_deadline = deadline;
+    }
+
     fn send(&mut self, frame: &Frame) -> Result<(), BusError> {
         if self.bus_off {
             return Err(BusError::new(
