@@ -296,21 +296,7 @@ pub fn tiny_spec() -> ModelSpec {
     }
 }
 
-/// The demo spec (firmware-config's default: D = 128, C = 4, K = 16, L = 8, 64×64, 3 joints,
-/// 4 heads, 1 layer, ff 256, scorer 64, convs [16, 32, 64, 64] stride 2).
+/// The demo spec (`ModelSpec::demo()` of firmware-config, the single definition).
 pub fn demo_spec() -> ModelSpec {
-    ModelSpec {
-        embed_dim: 128,
-        window: 4,
-        max_windows: 16,
-        context: 8,
-        image_height: 64,
-        image_width: 64,
-        heads: 4,
-        ff_dim: 256,
-        scorer_hidden: 64,
-        conv_channels: heapless::Vec::from_slice(&[16, 32, 64, 64]).expect("4 ≤ 8"),
-        conv_strides: heapless::Vec::from_slice(&[2, 2, 2, 2]).expect("4 ≤ 8"),
-        ..tiny_spec()
-    }
+    ModelSpec::demo()
 }

@@ -163,6 +163,36 @@ pub const CONV_KERNEL: usize = 4;
 pub const CONV_PADDING: usize = 1;
 
 impl ModelSpec {
+    /// The default demo model: D = 128, C = 4, K = 16, L = 8, 64×64 images, 3 joints, 4 heads,
+    /// 1 layer, feed-forward 256, scorer hidden 64, convs [16, 32, 64, 64] with stride 2.
+    pub fn demo() -> Self {
+        let mut conv_channels = heapless::Vec::new();
+        let mut conv_strides = heapless::Vec::new();
+        for (c, s) in [(16, 2), (32, 2), (64, 2), (64, 2)] {
+            // Capacity 8 ≥ 4 layers.
+            let _ = conv_channels.push(c);
+            let _ = conv_strides.push(s);
+        }
+        Self {
+            variant: Variant::Dynamind,
+            weighting: Weighting::Learned,
+            embed_dim: 128,
+            window: 4,
+            max_windows: 16,
+            context: 8,
+            image_height: 64,
+            image_width: 64,
+            joints: 3,
+            heads: 4,
+            layers: 1,
+            ff_dim: 256,
+            scorer_hidden: 64,
+            conv_channels,
+            conv_strides,
+            instruction_encoder: InstructionEncoder::HashV1,
+        }
+    }
+
     /// Width of the action vector `A`.
     pub fn action_dim(&self) -> usize {
         usize::from(self.joints) + 1
@@ -467,26 +497,9 @@ mod manifest {
 pub(crate) mod tests {
     use super::*;
 
-    /// The default demo spec (D = 128, C = 4, K = 16, L = 8, 64×64, 3 joints).
+    /// The default demo spec.
     pub fn spec() -> ModelSpec {
-        ModelSpec {
-            variant: Variant::Dynamind,
-            weighting: Weighting::Learned,
-            embed_dim: 128,
-            window: 4,
-            max_windows: 16,
-            context: 8,
-            image_height: 64,
-            image_width: 64,
-            joints: 3,
-            heads: 4,
-            layers: 1,
-            ff_dim: 256,
-            scorer_hidden: 64,
-            conv_channels: heapless::Vec::from_slice(&[16, 32, 64, 64]).unwrap(),
-            conv_strides: heapless::Vec::from_slice(&[2, 2, 2, 2]).unwrap(),
-            instruction_encoder: InstructionEncoder::HashV1,
-        }
+        ModelSpec::demo()
     }
 
     #[test]

@@ -357,29 +357,9 @@ pub fn pick_per_row(x: Tensor<3>, pos: &[usize]) -> Tensor<2> {
     x.reshape([b * n, d]).select(0, index_tensor(&idx, &device))
 }
 
-/// The default demo spec (CONTRACTS; `model::tests::spec()` of firmware-config): D = 128, C = 4,
-/// K = 16, L = 8, 64×64, 3 joints, 4 heads, 1 layer, ff 256, scorer hidden 64, convs
-/// [16, 32, 64, 64] stride 2.
+/// The default demo spec (`ModelSpec::demo()` of firmware-config, the single definition).
 pub fn default_spec() -> ModelSpec {
-    use dynamind_firmware_config::model::{InstructionEncoder, Weighting};
-    ModelSpec {
-        variant: Variant::Dynamind,
-        weighting: Weighting::Learned,
-        embed_dim: 128,
-        window: 4,
-        max_windows: 16,
-        context: 8,
-        image_height: 64,
-        image_width: 64,
-        joints: 3,
-        heads: 4,
-        layers: 1,
-        ff_dim: 256,
-        scorer_hidden: 64,
-        conv_channels: heapless::Vec::from_slice(&[16, 32, 64, 64]).expect("4 ≤ 8"),
-        conv_strides: heapless::Vec::from_slice(&[2, 2, 2, 2]).expect("4 ≤ 8"),
-        instruction_encoder: InstructionEncoder::HashV1,
-    }
+    ModelSpec::demo()
 }
 
 /// A tiny spec for tests (D = 16, 32×32 images, C = 2, K = 4, L = 4, 2 joints).
