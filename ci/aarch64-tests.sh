@@ -30,6 +30,7 @@ for p in "${PKGS[@]}"; do ARGS+=(-p "$p"); done
 nice -n 10 cargo test --target "$T" "${ARGS[@]}" --no-run
 T1=$(date +%s)
 # One test thread: qemu-user emulation of several threads on a 2-core machine only adds noise.
-cargo test --target "$T" "${ARGS[@]}" -- --test-threads=1
+# Tests that spawn the target's own binaries need the emulator named (no binfmt_misc here).
+DYNAMIND_TEST_RUNNER=qemu-aarch64-static cargo test --target "$T" "${ARGS[@]}" -- --test-threads=1
 T2=$(date +%s)
 echo "AARCH64-TESTS PASS packages=${PKGS[*]} build_s=$((T1 - T0)) run_s=$((T2 - T1))"

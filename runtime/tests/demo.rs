@@ -9,7 +9,6 @@ use dynamind_runtime::can::recorder::parse_log;
 use dynamind_runtime::demo::{self, DemoOptions};
 use dynamind_runtime::engine::Engine;
 use dynamind_sim::tasks::TaskFamily;
-use std::process::Command;
 
 #[test]
 fn demo_loop_drives_the_sim_firmware_and_records_both_directions() {
@@ -79,7 +78,7 @@ fn demo_loop_drives_the_sim_firmware_and_records_both_directions() {
 
 #[test]
 fn demo_without_a_bundle_names_it_and_the_command_that_makes_it() {
-    let out = Command::new(env!("CARGO_BIN_EXE_dynamind"))
+    let out = common::dynamind()
         .args(["demo", "--bundle", "/nonexistent/demo-int8"])
         .output()
         .unwrap();
@@ -99,7 +98,7 @@ fn check_and_run_report_config_errors_with_file_and_field() {
     let path = dir.path().join("edge.toml");
     std::fs::write(&path, text).unwrap();
     for cmd in ["check", "run"] {
-        let out = Command::new(env!("CARGO_BIN_EXE_dynamind"))
+        let out = common::dynamind()
             .args([cmd, "--config"])
             .arg(&path)
             .output()
@@ -123,7 +122,7 @@ fn check_prints_the_frames_it_would_send() {
     );
     let path = dir.path().join("edge.toml");
     std::fs::write(&path, text).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dynamind"))
+    let out = common::dynamind()
         .args(["check", "--config"])
         .arg(&path)
         .output()
@@ -158,7 +157,7 @@ fn replay_decodes_a_log_and_flags_undecodable_frames() {
         include_str!("../../firmware-config/examples/arm.toml"),
     )
     .unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dynamind"))
+    let out = common::dynamind()
         .arg("replay")
         .arg(&log)
         .arg("--config")
@@ -174,11 +173,7 @@ fn replay_decodes_a_log_and_flags_undecodable_frames() {
         "{stdout}"
     );
     std::fs::write(&log, "(1700000000.000000) vcan0 700#0002\nnot a line\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dynamind"))
-        .arg("replay")
-        .arg(&log)
-        .output()
-        .unwrap();
+    let out = common::dynamind().arg("replay").arg(&log).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("line 2"), "{err}");
 }

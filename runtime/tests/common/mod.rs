@@ -7,6 +7,21 @@ use dynamind_firmware_config::model::{ModelSpec, Precision};
 use safetensors::SafeTensors;
 use std::path::{Path, PathBuf};
 
+/// The `dynamind` binary as a command. Under cross-target emulation (`ci/aarch64-tests.sh`) the
+/// host kernel cannot exec an aarch64 binary by itself (no binfmt_misc on these machines), so the
+/// script names the emulator in `DYNAMIND_TEST_RUNNER`; natively it is unset.
+pub fn dynamind() -> std::process::Command {
+    let exe = env!("CARGO_BIN_EXE_dynamind");
+    match std::env::var_os("DYNAMIND_TEST_RUNNER") {
+        Some(runner) if !runner.is_empty() => {
+            let mut cmd = std::process::Command::new(runner);
+            cmd.arg(exe);
+            cmd
+        }
+        _ => std::process::Command::new(exe),
+    }
+}
+
 /// A run dir + exported bundle in a temp dir.
 pub struct Fixture {
     pub _dir: tempfile::TempDir,
