@@ -51,6 +51,22 @@ impl<'a> G<'a> {
         usize::from(self.spec.embed_dim)
     }
 
+    /// Quantise the linear weight `name.weight` ([din, dout]) to u8 per output column, record its
+    /// parameters for the manifest and add it to the graph; returns the node and the scales.
+    fn quantized_weight(&mut self, name: &str) -> (String, Vec<f32>) {
+        let wt = self.w.get(&format!("{name}.weight"));
+        let (din, dout) = (wt.shape[0], wt.shape[1]);
+        let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
+        let wname = format!("{name}.weight_quantized");
+        self.q.push(QuantParam {
+            tensor: wname.clone(),
+            scale: scales.clone(),
+            zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
+            axis: Some(1),
+        });
+        (self.b.weight_u8(&wname, &[din, dout], wq), scales)
+    }
+
     /// `x [n, din] · W + b` in the given form.
     fn linear(&mut self, x: &str, name: &str, form: LinearForm) -> String {
         let wt = self.w.get(&format!("{name}.weight"));
@@ -68,15 +84,7 @@ impl<'a> G<'a> {
                 self.b.op("Add", &[&y, &bias], vec![])
             }
             LinearForm::WeightOnly => {
-                let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
-                let wname = format!("{name}.weight_quantized");
-                self.q.push(QuantParam {
-                    tensor: wname.clone(),
-                    scale: scales.clone(),
-                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
-                    axis: Some(1),
-                });
-                let w = self.b.weight_u8(&wname, &[din, dout], wq);
+                let (w, scales) = self.quantized_weight(name);
                 let s = self.b.const_f32("w_scale", &[dout], &scales);
                 let z = self
                     .b
@@ -94,15 +102,7 @@ impl<'a> G<'a> {
                 // common zero point 128 and per-column scales, so MatMulInteger sees u8×u8 with
                 // scalar zero points (tract's integer einsum) and the per-column scale is a plain
                 // f32 multiply afterwards.
-                let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
-                let wname = format!("{name}.weight_quantized");
-                self.q.push(QuantParam {
-                    tensor: wname.clone(),
-                    scale: scales.clone(),
-                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
-                    axis: Some(1),
-                });
-                let w = self.b.weight_u8(&wname, &[din, dout], wq);
+                let (w, scales) = self.quantized_weight(name);
                 let wzp = self.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
                 let dq = self.b.op_multi("DynamicQuantizeLinear", &[x], 3);
                 let acc = self
@@ -344,17 +344,8 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let e = match fc_input_scale {
         // Static int8: the conv stack already produced u8 with a known scale (zero point 0).
         Some(a_scale) => {
-            let wt = w.get("encoder.fc.weight");
-            let (din, dout) = (wt.shape[0], wt.shape[1]);
-            let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
-            g.q.push(QuantParam {
-                tensor: "encoder.fc.weight_quantized".into(),
-                scale: scales.clone(),
-                zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); dout],
-                axis: Some(1),
-            });
-            let wn =
-                g.b.weight_u8("encoder.fc.weight_quantized", &[din, dout], wq);
+            let (wn, scales) = g.quantized_weight("encoder.fc");
+            let dout = scales.len();
             let bias =
                 g.b.weight_f32("encoder.fc.bias", &[dout], &w.get("encoder.fc.bias").data);
             let az = g.b.const_u8("a_zp", &[], &[0]);
