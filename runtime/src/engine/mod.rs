@@ -9,20 +9,21 @@
 //! [`crate::alloc_probe`]).
 
 mod ring;
+pub mod tick;
 
 pub use ring::Ring;
+pub use tick::GoalSource;
+use tick::{Graphs, TickReport, TickState, fill_mask};
 
 use crate::alloc_probe::tract_scope;
 use dynamind_firmware_config::MAX_JOINTS;
-use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::{
-    DType, FUSION_EPS, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, TensorInfo, Variant,
-    Weighting, io,
+    DType, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, TensorInfo, Variant, Weighting,
+    io,
 };
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 use tract_onnx::prelude::*;
 
 /// Why a bundle could not be loaded or a graph could not run.
@@ -71,31 +72,6 @@ fn role_name(role: GraphRole) -> &'static str {
         GraphRole::Frame => "frame",
         GraphRole::Reason => "reason",
         GraphRole::Act => "act",
-    }
-}
-
-/// Where the goal token of the current tick came from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum GoalSource {
-    /// The reason graph ran this tick.
-    Reasoned,
-    /// The goal predicted at an earlier tick (no window closed).
-    Held,
-    /// The instruction embedding (language-goal variant).
-    Instruction,
-    /// Zeros (behaviour-cloning variant).
-    Zeros,
-}
-
-impl GoalSource {
-    /// Lower-case name for traces.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Reasoned => "reasoned",
-            Self::Held => "held",
-            Self::Instruction => "instruction",
-            Self::Zeros => "zeros",
-        }
     }
 }
 
@@ -315,29 +291,68 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The bundle's graphs on tract: the [`Graphs`] backend of the shared tick.
+struct TractGraphs {
+    frame: Graph,
+    reason: Option<Graph>,
+    act: Graph,
+}
+
+impl Graphs for TractGraphs {
+    type Error = EngineError;
+
+    fn set_instruction(&mut self, q: &[f32]) -> Result<(), EngineError> {
+        match &mut self.reason {
+            Some(reason) => reason.with_input(0, |buf| buf.copy_from_slice(q)),
+            None => Ok(()),
+        }
+    }
+
+    fn frame(&mut self, image: &[u8], embedding: &mut [f32]) -> Result<f32, EngineError> {
+        self.frame.input_u8(0)?.copy_from_slice(image);
+        let mut score = 0.0;
+        self.frame.run(|out| {
+            embedding.copy_from_slice(&out[0][..embedding.len()]);
+            score = out[1][0];
+        })?;
+        Ok(score)
+    }
+
+    fn reason(&mut self, dynamics: &Ring, goal: &mut [f32]) -> Result<(), EngineError> {
+        let Some(reason) = &mut self.reason else {
+            return Ok(());
+        };
+        let (dyn_in, mask_in) = (1, 2);
+        reason.with_input(dyn_in, |buf| dynamics.copy_left_aligned(buf, None))?;
+        reason.with_input(mask_in, |mask| fill_mask(mask, dynamics.len()))?;
+        reason.run(|out| goal.copy_from_slice(&out[0][..goal.len()]))
+    }
+
+    fn act(
+        &mut self,
+        goal: &[f32],
+        frames: &Ring,
+        actions: &Ring,
+        action: &mut [f32],
+    ) -> Result<(), EngineError> {
+        let (goal_in, frames_in, actions_in, mask_in) = (0, 1, 2, 3);
+        let act = &mut self.act;
+        act.with_input(goal_in, |buf| buf.copy_from_slice(goal))?;
+        act.with_input(frames_in, |buf| frames.copy_left_aligned(buf, None))?;
+        act.with_input(actions_in, |buf| actions.copy_left_aligned(buf, None))?;
+        act.with_input(mask_in, |mask| fill_mask(mask, frames.len()))?;
+        act.run(|out| action.copy_from_slice(&out[0][..action.len()]))
+    }
+}
+
 /// The loaded model and its inference state (one episode at a time).
 pub struct Engine {
     spec: ModelSpec,
     precision: Precision,
-    frame: Graph,
-    reason: Option<Graph>,
-    act: Graph,
-    d: usize,
-    a: usize,
-    window: usize,
+    graphs: TractGraphs,
+    state: TickState,
     image_len: usize,
-    /// Instruction embedding `q`.
-    instruction: Box<[f32]>,
-    frames: Ring,
-    actions: Ring,
-    dynamics: Ring,
-    /// Running fusion sums: Σ w·e, Σ w, frames in the open window.
-    sum_e: Box<[f32]>,
-    sum_w: f32,
-    in_window: usize,
-    goal: Box<[f32]>,
-    action: Box<[f32]>,
-    tick: u64,
+    report: TickReport,
     info: StepInfo,
 }
 
@@ -367,30 +382,12 @@ impl Engine {
             Variant::Dynamind => Some(Graph::load(dir, &spec, need(GraphRole::Reason)?)?),
             Variant::Bc | Variant::LanguageGoal => None,
         };
-        let d = usize::from(spec.embed_dim);
-        let a = spec.action_dim();
-        let l = usize::from(spec.context);
-        let k = usize::from(spec.max_windows);
-        let image_len = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
         let mut engine = Self {
             precision: manifest.precision,
-            frame,
-            reason,
-            act,
-            d,
-            a,
-            window: usize::from(spec.window),
-            image_len,
-            instruction: vec![0.0; d].into_boxed_slice(),
-            frames: Ring::new(l, d),
-            actions: Ring::new(l, a),
-            dynamics: Ring::new(k, d),
-            sum_e: vec![0.0; d].into_boxed_slice(),
-            sum_w: 0.0,
-            in_window: 0,
-            goal: vec![0.0; d].into_boxed_slice(),
-            action: vec![0.0; a].into_boxed_slice(),
-            tick: 0,
+            graphs: TractGraphs { frame, reason, act },
+            state: TickState::new(&spec),
+            image_len: 3 * usize::from(spec.image_height) * usize::from(spec.image_width),
+            report: TickReport::default(),
             info: StepInfo::default(),
             spec,
         };
@@ -415,25 +412,12 @@ impl Engine {
 
     /// Width of the action vector (joints + gripper logit).
     pub fn action_dim(&self) -> usize {
-        self.a
+        self.spec.action_dim()
     }
 
     /// Starts an episode: clears the rings and sums and encodes `instruction` as `q`.
     pub fn reset(&mut self, instruction: &str) -> Result<(), EngineError> {
-        instruction::encode(instruction, &mut self.instruction);
-        self.frames.clear();
-        self.actions.clear();
-        self.dynamics.clear();
-        self.sum_e.fill(0.0);
-        self.sum_w = 0.0;
-        self.in_window = 0;
-        self.goal.fill(0.0);
-        self.tick = 0;
-        if let Some(reason) = &mut self.reason {
-            let q = &self.instruction;
-            reason.with_input(0, |buf| buf.copy_from_slice(q))?;
-        }
-        Ok(())
+        self.state.reset(&mut self.graphs, instruction)
     }
 
     /// What happened in the last step.
@@ -450,118 +434,33 @@ impl Engine {
                 want: self.image_len,
             });
         }
+        let r = &mut self.report;
+        self.state.step(&mut self.graphs, image, r)?;
+        let action = self.state.action();
+        let n = action.len().min(MAX_JOINTS + 1);
         let mut info = StepInfo {
-            tick: self.tick,
-            ..StepInfo::default()
+            tick: r.tick,
+            score: r.score,
+            window_closed: r.window_closed,
+            windows: r.windows,
+            goal_norm: 0.0,
+            goal_source: r.goal_source,
+            frame_us: whole_us(r.frame_us),
+            reason_us: whole_us(r.reason_us),
+            act_us: whole_us(r.act_us),
+            action: [0.0; MAX_JOINTS + 1],
+            action_len: n,
         };
-        let d = self.d;
-
-        // 1. frame → e_t, w_t, straight into a new slot of the frame ring.
-        self.frame.input_u8(0)?.copy_from_slice(image);
-        let t0 = Instant::now();
-        let e_t = self.frames.push();
-        let mut score = 0.0;
-        self.frame.run(|out| {
-            e_t.copy_from_slice(&out[0][..d]);
-            score = out[1][0];
-        })?;
-        info.frame_us = elapsed_us(t0);
-        // The action slot of the newest frame holds zeros until the act graph decides it.
-        self.actions.push();
-        let w = match self.spec.weighting {
-            Weighting::Equal => 1.0,
-            _ => score,
-        };
-        info.score = w;
-
-        // 2. fusion (eq. 2) with running sums.
-        let e_t = self.frames.newest().unwrap_or(&[]);
-        for (s, e) in self.sum_e.iter_mut().zip(e_t) {
-            *s += w * e;
-        }
-        self.sum_w += w;
-        self.in_window += 1;
-        if self.in_window == self.window {
-            let denom = self.sum_w.max(FUSION_EPS);
-            let h = self.dynamics.push();
-            for (h, s) in h.iter_mut().zip(self.sum_e.iter()) {
-                *h = s / denom;
-            }
-            self.sum_e.fill(0.0);
-            self.sum_w = 0.0;
-            self.in_window = 0;
-            info.window_closed = true;
-        }
-        info.windows = self.dynamics.len();
-
-        // 3. reason at t = 0 and whenever a window closed.
-        info.goal_source = Some(match self.spec.variant {
-            Variant::Bc => GoalSource::Zeros,
-            Variant::LanguageGoal => {
-                self.goal.copy_from_slice(&self.instruction);
-                GoalSource::Instruction
-            }
-            Variant::Dynamind => {
-                if self.tick == 0 || info.window_closed {
-                    if let Some(reason) = &mut self.reason {
-                        let (dyn_in, mask_in) = (1, 2);
-                        let t0 = Instant::now();
-                        let dynamics = &self.dynamics;
-                        reason.with_input(dyn_in, |buf| dynamics.copy_left_aligned(buf, None))?;
-                        reason.with_input(mask_in, |mask| fill_mask(mask, dynamics.len()))?;
-                        let goal = &mut self.goal;
-                        reason.run(|out| goal.copy_from_slice(&out[0][..d]))?;
-                        info.reason_us = elapsed_us(t0);
-                    }
-                    GoalSource::Reasoned
-                } else {
-                    GoalSource::Held
-                }
-            }
-        });
-        info.goal_norm = self.goal.iter().map(|v| v * v).sum::<f32>().sqrt();
-
-        // 4. act on [g, e_0, a_0, …] from the rings.
-        let t0 = Instant::now();
-        let (goal, frames, actions) = (&self.goal, &self.frames, &self.actions);
-        let (goal_in, frames_in, actions_in, mask_in) = (0, 1, 2, 3);
-        self.act
-            .with_input(goal_in, |buf| buf.copy_from_slice(goal))?;
-        self.act
-            .with_input(frames_in, |buf| frames.copy_left_aligned(buf, None))?;
-        self.act
-            .with_input(actions_in, |buf| actions.copy_left_aligned(buf, None))?;
-        self.act
-            .with_input(mask_in, |mask| fill_mask(mask, frames.len()))?;
-        let action = &mut self.action;
-        let a = self.a;
-        self.act.run(|out| action.copy_from_slice(&out[0][..a]))?;
-        info.act_us = elapsed_us(t0);
-
-        // 5. feed the decision back: joint targets as predicted, gripper as 1.0/0.0.
-        if let Some(slot) = self.actions.newest_mut() {
-            slot.copy_from_slice(&self.action);
-            let g = a - 1;
-            slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
-        }
-        let n = a.min(MAX_JOINTS + 1);
-        info.action[..n].copy_from_slice(&self.action[..n]);
-        info.action_len = n;
-        self.tick += 1;
+        info.action[..n].copy_from_slice(&action[..n]);
+        info.goal_norm = self.state.goal().iter().map(|v| v * v).sum::<f32>().sqrt();
         self.info = info;
-        Ok(&self.action)
+        Ok(self.state.action())
     }
 }
 
-/// 1.0 for the first `valid` slots, 0.0 after.
-fn fill_mask(mask: &mut [f32], valid: usize) {
-    for (i, m) in mask.iter_mut().enumerate() {
-        *m = if i < valid { 1.0 } else { 0.0 };
-    }
-}
-
-fn elapsed_us(t0: Instant) -> u32 {
-    u32::try_from(t0.elapsed().as_micros()).unwrap_or(u32::MAX)
+fn whole_us(us: f64) -> u32 {
+    // Saturating float → int cast: a tick never lasts 71 minutes.
+    us as u32
 }
 
 /// Names of the graph inputs in the order the engine fills them (kept beside the indices above).

@@ -7,21 +7,19 @@
 //! default); `libonnxruntime.so` comes from the `onnxruntime` PyPI wheel
 //! (`scripts/install-onnxruntime.sh`) and is loaded at run time by [`init`].
 //!
-//! The tick semantics are copied from the engine line by line (frame → ring → fusion sums →
-//! reason when a window closed or at t = 0 → act on the rings → feed the decision back), so the
-//! two engines' actions agree to float rounding on the same frames; `dynamind bench` prints the
-//! largest difference it saw, which is the check that the peer does the same work.
+//! The tick itself (frame → ring → fusion sums → reason when a window closed or at t = 0 → act on
+//! the rings → feed the decision back) is the engine's own [`crate::engine::tick::TickState`]:
+//! only the graph calls differ, so the two engines' actions agree to float rounding on the same
+//! frames; `dynamind bench` prints the largest difference it saw, the check that the peer did the
+//! same work.
 
 use crate::engine::Ring;
-use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{
-    DType, FUSION_EPS, GraphRole, Manifest, ModelSpec, Precision, Variant, Weighting,
-};
+use crate::engine::tick::{GoalSource, Graphs, TickReport, TickState, fill_mask};
+use dynamind_firmware_config::model::{DType, GraphRole, Manifest, ModelSpec, Precision, Variant};
 use ort::environment::Environment;
 use ort::session::{Session, SessionInputValue, builder::GraphOptimizationLevel};
 use ort::value::{DynTensor, Tensor};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 /// Why the peer could not load or run.
 #[derive(Debug, thiserror::Error)]
@@ -223,26 +221,65 @@ impl PeerGraph {
     }
 }
 
-/// The bundle on ONNX Runtime with the engine's ring-buffer inference (one episode at a time).
-pub struct PeerEngine {
-    spec: ModelSpec,
-    precision: Precision,
+/// The bundle's graphs on ONNX Runtime: the [`Graphs`] backend of the shared tick.
+struct PeerGraphs {
     frame: PeerGraph,
     reason: Option<PeerGraph>,
     act: PeerGraph,
-    d: usize,
-    a: usize,
+}
+
+impl Graphs for PeerGraphs {
+    type Error = PeerError;
+
+    fn set_instruction(&mut self, q: &[f32]) -> Result<(), PeerError> {
+        if let Some(reason) = &mut self.reason {
+            reason.input_f32(0)?.copy_from_slice(q);
+        }
+        Ok(())
+    }
+
+    fn frame(&mut self, image: &[u8], embedding: &mut [f32]) -> Result<f32, PeerError> {
+        self.frame.input_u8(0)?.copy_from_slice(image);
+        let mut score = 0.0;
+        self.frame.run(|out| {
+            embedding.copy_from_slice(&out[0][..embedding.len()]);
+            score = out[1][0];
+        })?;
+        Ok(score)
+    }
+
+    fn reason(&mut self, dynamics: &Ring, goal: &mut [f32]) -> Result<(), PeerError> {
+        let Some(reason) = &mut self.reason else {
+            return Ok(());
+        };
+        dynamics.copy_left_aligned(reason.input_f32(1)?, None);
+        fill_mask(reason.input_f32(2)?, dynamics.len());
+        reason.run(|out| goal.copy_from_slice(&out[0][..goal.len()]))
+    }
+
+    fn act(
+        &mut self,
+        goal: &[f32],
+        frames: &Ring,
+        actions: &Ring,
+        action: &mut [f32],
+    ) -> Result<(), PeerError> {
+        self.act.input_f32(0)?.copy_from_slice(goal);
+        frames.copy_left_aligned(self.act.input_f32(1)?, None);
+        actions.copy_left_aligned(self.act.input_f32(2)?, None);
+        fill_mask(self.act.input_f32(3)?, frames.len());
+        self.act
+            .run(|out| action.copy_from_slice(&out[0][..action.len()]))
+    }
+}
+
+/// The bundle on ONNX Runtime with the engine's ring-buffer inference (one episode at a time).
+pub struct PeerEngine {
+    precision: Precision,
+    graphs: PeerGraphs,
+    state: TickState,
     image_len: usize,
-    instruction: Box<[f32]>,
-    frames: Ring,
-    actions: Ring,
-    dynamics: Ring,
-    sum_e: Box<[f32]>,
-    sum_w: f32,
-    in_window: usize,
-    goal: Box<[f32]>,
-    action: Box<[f32]>,
-    tick: u64,
+    report: TickReport,
     info: PeerStepInfo,
 }
 
@@ -273,30 +310,13 @@ impl PeerEngine {
             )?),
             Variant::Bc | Variant::LanguageGoal => None,
         };
-        let d = usize::from(spec.embed_dim);
-        let a = spec.action_dim();
-        let l = usize::from(spec.context);
-        let k = usize::from(spec.max_windows);
         let mut peer = Self {
             precision: manifest.precision,
-            frame,
-            reason,
-            act,
-            d,
-            a,
+            graphs: PeerGraphs { frame, reason, act },
+            state: TickState::new(&spec),
             image_len: 3 * usize::from(spec.image_height) * usize::from(spec.image_width),
-            instruction: vec![0.0; d].into_boxed_slice(),
-            frames: Ring::new(l, d),
-            actions: Ring::new(l, a),
-            dynamics: Ring::new(k, d),
-            sum_e: vec![0.0; d].into_boxed_slice(),
-            sum_w: 0.0,
-            in_window: 0,
-            goal: vec![0.0; d].into_boxed_slice(),
-            action: vec![0.0; a].into_boxed_slice(),
-            tick: 0,
+            report: TickReport::default(),
             info: PeerStepInfo::default(),
-            spec,
         };
         peer.reset("")?;
         Ok(peer)
@@ -314,19 +334,7 @@ impl PeerEngine {
 
     /// Starts an episode (as [`crate::engine::Engine::reset`]).
     pub fn reset(&mut self, text: &str) -> Result<(), PeerError> {
-        instruction::encode(text, &mut self.instruction);
-        self.frames.clear();
-        self.actions.clear();
-        self.dynamics.clear();
-        self.sum_e.fill(0.0);
-        self.sum_w = 0.0;
-        self.in_window = 0;
-        self.goal.fill(0.0);
-        self.tick = 0;
-        if let Some(reason) = &mut self.reason {
-            reason.input_f32(0)?.copy_from_slice(&self.instruction);
-        }
-        Ok(())
+        self.state.reset(&mut self.graphs, text)
     }
 
     /// One tick, as [`crate::engine::Engine::step`].
@@ -337,88 +345,15 @@ impl PeerEngine {
                 want: self.image_len,
             });
         }
-        let mut info = PeerStepInfo::default();
-        let d = self.d;
-
-        self.frame.input_u8(0)?.copy_from_slice(image);
-        let t0 = Instant::now();
-        let e_t = self.frames.push();
-        let mut score = 0.0;
-        self.frame.run(|out| {
-            e_t.copy_from_slice(&out[0][..d]);
-            score = out[1][0];
-        })?;
-        info.frame_us = us(t0);
-        self.actions.push();
-        let w = match self.spec.weighting {
-            Weighting::Equal => 1.0,
-            _ => score,
+        let r = &mut self.report;
+        self.state.step(&mut self.graphs, image, r)?;
+        self.info = PeerStepInfo {
+            window_closed: r.window_closed,
+            reasoned: r.goal_source == Some(GoalSource::Reasoned),
+            frame_us: r.frame_us,
+            reason_us: r.reason_us,
+            act_us: r.act_us,
         };
-
-        let e_t = self.frames.newest().unwrap_or(&[]);
-        for (s, e) in self.sum_e.iter_mut().zip(e_t) {
-            *s += w * e;
-        }
-        self.sum_w += w;
-        self.in_window += 1;
-        if self.in_window == usize::from(self.spec.window) {
-            let denom = self.sum_w.max(FUSION_EPS);
-            let h = self.dynamics.push();
-            for (h, s) in h.iter_mut().zip(self.sum_e.iter()) {
-                *h = s / denom;
-            }
-            self.sum_e.fill(0.0);
-            self.sum_w = 0.0;
-            self.in_window = 0;
-            info.window_closed = true;
-        }
-
-        match self.spec.variant {
-            Variant::Bc => {}
-            Variant::LanguageGoal => self.goal.copy_from_slice(&self.instruction),
-            Variant::Dynamind => {
-                if (self.tick == 0 || info.window_closed)
-                    && let Some(reason) = &mut self.reason
-                {
-                    let t0 = Instant::now();
-                    let n = self.dynamics.len();
-                    self.dynamics.copy_left_aligned(reason.input_f32(1)?, None);
-                    fill_mask(reason.input_f32(2)?, n);
-                    let goal = &mut self.goal;
-                    reason.run(|out| goal.copy_from_slice(&out[0][..d]))?;
-                    info.reason_us = us(t0);
-                    info.reasoned = true;
-                }
-            }
-        }
-
-        let t0 = Instant::now();
-        self.act.input_f32(0)?.copy_from_slice(&self.goal);
-        self.frames.copy_left_aligned(self.act.input_f32(1)?, None);
-        self.actions.copy_left_aligned(self.act.input_f32(2)?, None);
-        fill_mask(self.act.input_f32(3)?, self.frames.len());
-        let action = &mut self.action;
-        let a = self.a;
-        self.act.run(|out| action.copy_from_slice(&out[0][..a]))?;
-        info.act_us = us(t0);
-
-        if let Some(slot) = self.actions.newest_mut() {
-            slot.copy_from_slice(&self.action);
-            let g = a - 1;
-            slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
-        }
-        self.tick += 1;
-        self.info = info;
-        Ok(&self.action)
+        Ok(self.state.action())
     }
-}
-
-fn fill_mask(mask: &mut [f32], valid: usize) {
-    for (i, m) in mask.iter_mut().enumerate() {
-        *m = if i < valid { 1.0 } else { 0.0 };
-    }
-}
-
-fn us(t0: Instant) -> f64 {
-    t0.elapsed().as_secs_f64() * 1e6
 }

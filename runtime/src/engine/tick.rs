@@ -1,0 +1,341 @@
+//! The tick of `dynamind_firmware_config::model` (module docs, steps 1–5), written once for every
+//! backend: the rings, the running fusion sums, when the reason graph runs and what is fed back.
+//! A backend ([`Graphs`]: tract in [`super::Engine`], ONNX Runtime in the peer) only moves the
+//! rings into its input tensors and runs a graph, so the two engines cannot drift apart.
+//!
+//! Everything is sized at construction; [`TickState::step`] allocates nothing.
+
+use super::Ring;
+use dynamind_firmware_config::instruction;
+use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting};
+use std::time::Instant;
+
+/// The bundle's three graphs as one backend runs them. Each call writes its inputs from the
+/// arguments (rings left-aligned with [`Ring::copy_left_aligned`], masks with [`fill_mask`]) and
+/// its outputs into the given buffers.
+pub trait Graphs {
+    /// The backend's error.
+    type Error;
+    /// Takes the instruction embedding `q` (the reason graph's constant input for an episode).
+    fn set_instruction(&mut self, q: &[f32]) -> Result<(), Self::Error>;
+    /// frame: `image` (u8 RGB `[3, H, W]`) → `embedding` (`D`); returns the FrameScorer's `w_t`.
+    fn frame(&mut self, image: &[u8], embedding: &mut [f32]) -> Result<f32, Self::Error>;
+    /// reason: the dynamics ring (and its mask) → `goal` (`D`).
+    fn reason(&mut self, dynamics: &Ring, goal: &mut [f32]) -> Result<(), Self::Error>;
+    /// act: goal, frame and action rings (and the frames' mask) → `action` (`A`).
+    fn act(
+        &mut self,
+        goal: &[f32],
+        frames: &Ring,
+        actions: &Ring,
+        action: &mut [f32],
+    ) -> Result<(), Self::Error>;
+}
+
+/// Where the goal token of the current tick came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GoalSource {
+    /// The reason graph ran this tick.
+    Reasoned,
+    /// The goal predicted at an earlier tick (no window closed).
+    Held,
+    /// The instruction embedding (language-goal variant).
+    Instruction,
+    /// Zeros (behaviour-cloning variant).
+    Zeros,
+}
+
+impl GoalSource {
+    /// Lower-case name for traces.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Reasoned => "reasoned",
+            Self::Held => "held",
+            Self::Instruction => "instruction",
+            Self::Zeros => "zeros",
+        }
+    }
+}
+
+/// What one [`TickState::step`] did (times in µs, f64 for sub-µs resolution).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct TickReport {
+    /// Tick index since the last reset.
+    pub tick: u64,
+    /// The weight fused for this frame (1.0 under equal weighting).
+    pub score: f32,
+    /// True if a fusion window closed at this tick.
+    pub window_closed: bool,
+    /// Windows held in the dynamics ring.
+    pub windows: usize,
+    /// Where the goal came from (`None` before the first step).
+    pub goal_source: Option<GoalSource>,
+    /// Time in the frame graph.
+    pub frame_us: f64,
+    /// Time in the reason graph (0 if it did not run).
+    pub reason_us: f64,
+    /// Time in the act graph.
+    pub act_us: f64,
+}
+
+/// The inference state carried from tick to tick for one episode.
+pub struct TickState {
+    variant: Variant,
+    equal_weighting: bool,
+    window: usize,
+    /// Instruction embedding `q`.
+    instruction: Box<[f32]>,
+    frames: Ring,
+    actions: Ring,
+    dynamics: Ring,
+    /// Running fusion sums: Σ w·e, Σ w, frames in the open window.
+    sum_e: Box<[f32]>,
+    sum_w: f32,
+    in_window: usize,
+    goal: Box<[f32]>,
+    action: Box<[f32]>,
+    tick: u64,
+}
+
+impl TickState {
+    /// Rings and sums sized for `spec` (the only allocations the tick ever makes).
+    pub fn new(spec: &ModelSpec) -> Self {
+        let d = usize::from(spec.embed_dim);
+        let a = spec.action_dim();
+        let l = usize::from(spec.context);
+        Self {
+            variant: spec.variant,
+            equal_weighting: spec.weighting == Weighting::Equal,
+            window: usize::from(spec.window),
+            instruction: vec![0.0; d].into_boxed_slice(),
+            frames: Ring::new(l, d),
+            actions: Ring::new(l, a),
+            dynamics: Ring::new(usize::from(spec.max_windows), d),
+            sum_e: vec![0.0; d].into_boxed_slice(),
+            sum_w: 0.0,
+            in_window: 0,
+            goal: vec![0.0; d].into_boxed_slice(),
+            action: vec![0.0; a].into_boxed_slice(),
+            tick: 0,
+        }
+    }
+
+    /// Starts an episode: clears the rings and sums and hands `q = encode(text)` to the backend.
+    pub fn reset<G: Graphs>(&mut self, graphs: &mut G, text: &str) -> Result<(), G::Error> {
+        instruction::encode(text, &mut self.instruction);
+        self.frames.clear();
+        self.actions.clear();
+        self.dynamics.clear();
+        self.sum_e.fill(0.0);
+        self.sum_w = 0.0;
+        self.in_window = 0;
+        self.goal.fill(0.0);
+        self.tick = 0;
+        graphs.set_instruction(&self.instruction)
+    }
+
+    /// The goal token the last act ran on.
+    pub fn goal(&self) -> &[f32] {
+        &self.goal
+    }
+
+    /// The action of the last step (zeros before the first).
+    pub fn action(&self) -> &[f32] {
+        &self.action
+    }
+
+    /// One control tick on `image`: the raw action (joint targets in rad, then the gripper logit).
+    pub fn step<G: Graphs>(
+        &mut self,
+        graphs: &mut G,
+        image: &[u8],
+        report: &mut TickReport,
+    ) -> Result<&[f32], G::Error> {
+        *report = TickReport {
+            tick: self.tick,
+            ..TickReport::default()
+        };
+
+        // 1. frame → e_t, w_t, straight into a new slot of the frame ring.
+        let t0 = Instant::now();
+        let score = graphs.frame(image, self.frames.push())?;
+        report.frame_us = us(t0);
+        // The action slot of the newest frame holds zeros until the act graph decides it.
+        self.actions.push();
+        let w = if self.equal_weighting { 1.0 } else { score };
+        report.score = w;
+
+        // 2. fusion (eq. 2) with running sums.
+        let e_t = self.frames.newest().unwrap_or(&[]);
+        for (s, e) in self.sum_e.iter_mut().zip(e_t) {
+            *s += w * e;
+        }
+        self.sum_w += w;
+        self.in_window += 1;
+        if self.in_window == self.window {
+            let denom = self.sum_w.max(FUSION_EPS);
+            for (h, s) in self.dynamics.push().iter_mut().zip(self.sum_e.iter()) {
+                *h = s / denom;
+            }
+            self.sum_e.fill(0.0);
+            self.sum_w = 0.0;
+            self.in_window = 0;
+            report.window_closed = true;
+        }
+        report.windows = self.dynamics.len();
+
+        // 3. the goal: reason at t = 0 and whenever a window closed; held in between.
+        report.goal_source = Some(match self.variant {
+            Variant::Bc => GoalSource::Zeros,
+            Variant::LanguageGoal => {
+                self.goal.copy_from_slice(&self.instruction);
+                GoalSource::Instruction
+            }
+            Variant::Dynamind if self.tick == 0 || report.window_closed => {
+                let t0 = Instant::now();
+                graphs.reason(&self.dynamics, &mut self.goal)?;
+                report.reason_us = us(t0);
+                GoalSource::Reasoned
+            }
+            Variant::Dynamind => GoalSource::Held,
+        });
+
+        // 4. act on [g, e_0, a_0, …] from the rings.
+        let t0 = Instant::now();
+        graphs.act(&self.goal, &self.frames, &self.actions, &mut self.action)?;
+        report.act_us = us(t0);
+
+        // 5. feed the decision back: joint targets as predicted, gripper as 1.0/0.0.
+        if let Some(slot) = self.actions.newest_mut() {
+            slot.copy_from_slice(&self.action);
+            let g = slot.len() - 1;
+            slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
+        }
+        self.tick += 1;
+        Ok(&self.action)
+    }
+}
+
+/// 1.0 for the first `valid` slots, 0.0 after.
+pub fn fill_mask(mask: &mut [f32], valid: usize) {
+    for (i, m) in mask.iter_mut().enumerate() {
+        *m = if i < valid { 1.0 } else { 0.0 };
+    }
+}
+
+fn us(t0: Instant) -> f64 {
+    t0.elapsed().as_secs_f64() * 1e6
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A backend with arithmetic graphs, so every tick's inputs can be checked by hand.
+    #[derive(Default)]
+    struct Fake {
+        q0: f32,
+        reasons: Vec<(u64, Vec<f32>)>,
+        acts: Vec<(Vec<f32>, Vec<f32>)>,
+        n: u64,
+    }
+
+    impl Graphs for Fake {
+        type Error = ();
+        fn set_instruction(&mut self, q: &[f32]) -> Result<(), ()> {
+            self.q0 = q[0];
+            Ok(())
+        }
+        fn frame(&mut self, image: &[u8], e: &mut [f32]) -> Result<f32, ()> {
+            e.fill(f32::from(image[0]));
+            // Weights 1, 0.5, 1, 0.5, … so fusion is visibly weighted.
+            Ok(if image[0] % 2 == 1 { 1.0 } else { 0.5 })
+        }
+        fn reason(&mut self, dynamics: &Ring, goal: &mut [f32]) -> Result<(), ()> {
+            let rows: Vec<f32> = (0..dynamics.len()).map(|i| dynamics.row(i)[0]).collect();
+            self.reasons.push((self.n, rows));
+            goal.fill(100.0 + dynamics.len() as f32);
+            Ok(())
+        }
+        fn act(
+            &mut self,
+            goal: &[f32],
+            frames: &Ring,
+            actions: &Ring,
+            out: &mut [f32],
+        ) -> Result<(), ()> {
+            self.n += 1;
+            let f: Vec<f32> = (0..frames.len()).map(|i| frames.row(i)[0]).collect();
+            let a: Vec<f32> = (0..actions.len()).map(|i| actions.row(i)[1]).collect();
+            self.acts.push((f, a));
+            out.fill(goal[0]);
+            // Gripper logit alternates sign: fed back as 1.0 / 0.0.
+            let last = out.len() - 1;
+            out[last] = if self.n % 2 == 1 { 3.0 } else { -3.0 };
+            Ok(())
+        }
+    }
+
+    fn spec() -> ModelSpec {
+        let mut s = ModelSpec::demo();
+        s.embed_dim = 2;
+        s.window = 2;
+        s.context = 3;
+        s.max_windows = 2;
+        s.joints = 1;
+        s
+    }
+
+    #[test]
+    fn fusion_reason_schedule_and_feedback_follow_the_model_docs() {
+        let spec = spec();
+        let mut st = TickState::new(&spec);
+        let mut g = Fake::default();
+        st.reset(&mut g, "pick the red block").unwrap();
+        let mut rep = TickReport::default();
+        for px in 1..=5u8 {
+            st.step(&mut g, &[px], &mut rep).unwrap();
+        }
+        // Windows close at ticks 1 and 3: h = (1·1 + 0.5·2)/1.5 and (1·3 + 0.5·4)/1.5.
+        let (h1, h2) = (2.0 / 1.5, 5.0 / 1.5);
+        assert_eq!(
+            g.reasons.len(),
+            3,
+            "reason at t = 0 and at each closed window"
+        );
+        assert_eq!(g.reasons[0], (0, vec![]));
+        assert_eq!(g.reasons[1].1, vec![h1]);
+        assert_eq!(g.reasons[2].1, vec![h1, h2]);
+        // The frame ring keeps the newest 3; the newest frame's action slot is zero during act,
+        // earlier slots hold the fed-back joint target (the held goal 100 + windows).
+        assert_eq!(g.acts[4].0, vec![3.0, 4.0, 5.0]);
+        assert_eq!(
+            g.acts[4].1,
+            vec![1.0, 0.0, 0.0],
+            "gripper fed back as 1.0 / 0.0"
+        );
+        assert_eq!(rep.tick, 4);
+        assert_eq!(rep.goal_source, Some(GoalSource::Held));
+        assert_eq!(st.goal()[0], 102.0);
+        assert!(g.q0 != 0.0, "the instruction reached the backend");
+        // A reset forgets everything: the next tick reasons on an empty ring again.
+        st.reset(&mut g, "pick the red block").unwrap();
+        st.step(&mut g, &[1], &mut rep).unwrap();
+        assert_eq!(g.reasons.last().unwrap().1, Vec::<f32>::new());
+        assert_eq!(g.acts.last().unwrap().0, vec![1.0]);
+    }
+
+    #[test]
+    fn equal_weighting_ignores_the_score() {
+        let mut spec = spec();
+        spec.weighting = Weighting::Equal;
+        let mut st = TickState::new(&spec);
+        let mut g = Fake::default();
+        st.reset(&mut g, "x").unwrap();
+        let mut rep = TickReport::default();
+        st.step(&mut g, &[1], &mut rep).unwrap();
+        st.step(&mut g, &[2], &mut rep).unwrap();
+        assert_eq!(g.reasons[1].1, vec![1.5], "plain mean of 1 and 2");
+        assert_eq!(rep.score, 1.0);
+    }
+}
