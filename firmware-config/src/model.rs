@@ -402,13 +402,21 @@ mod manifest {
         /// Read and check `dir/manifest.json` (format, spec, one graph per role at most).
         pub fn read(dir: &Path) -> Result<Self, ManifestError> {
             let file = dir.join(MANIFEST_FILE);
-            let err = |message: String| ManifestError {
+            let text = std::fs::read_to_string(&file).map_err(|e| ManifestError {
                 file: file.clone(),
+                message: format!("cannot read: {e}"),
+            })?;
+            Self::parse(&text, &file)
+        }
+
+        /// Parse and check a manifest's JSON `text`; errors name `file` (also for a bundle
+        /// embedded in a binary, which has no file on disk).
+        pub fn parse(text: &str, file: &Path) -> Result<Self, ManifestError> {
+            let err = |message: String| ManifestError {
+                file: file.to_path_buf(),
                 message,
             };
-            let text =
-                std::fs::read_to_string(&file).map_err(|e| err(format!("cannot read: {e}")))?;
-            let m: Manifest = serde_json::from_str(&text)
+            let m: Manifest = serde_json::from_str(text)
                 .map_err(|e| err(format!("line {}, column {}: {e}", e.line(), e.column())))?;
             if m.format != MANIFEST_FORMAT {
                 return Err(err(format!(

@@ -17,9 +17,6 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-/// The bundle the demo uses unless `--bundle` says otherwise.
-const DEMO_BUNDLE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/bundles/demo-int8");
-
 #[derive(Parser, Debug)]
 #[command(
     name = "dynamind",
@@ -36,9 +33,10 @@ enum Command {
     /// The bundled model drives the sim arm over the in-process virtual CAN bus for a few tasks,
     /// then prints success per task, ticks and latency percentiles.
     Demo {
-        /// Model bundle directory (manifest.json + ONNX graphs).
-        #[arg(long, default_value = DEMO_BUNDLE)]
-        bundle: PathBuf,
+        /// Model bundle directory (manifest.json + ONNX graphs); default: the demo bundle built
+        /// into this binary (runtime/bundles/demo-int8).
+        #[arg(long)]
+        bundle: Option<PathBuf>,
         /// Episodes per task family.
         #[arg(long, default_value_t = 4)]
         episodes: usize,
@@ -119,7 +117,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             demo_cmd(
-                &bundle,
+                bundle.as_deref(),
                 DemoOptions {
                     episodes_per_task: episodes,
                     seed,
@@ -161,18 +159,24 @@ fn load_bundle(dir: &Path) -> anyhow::Result<Engine> {
 }
 
 fn demo_cmd(
-    bundle: &Path,
+    bundle: Option<&Path>,
     opts: DemoOptions,
     candump: Option<PathBuf>,
     trace: Option<PathBuf>,
     json: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let cfg = dynamind_sim::default_config();
-    let mut engine = load_bundle(bundle)?;
+    let (mut engine, bundle) = match bundle {
+        Some(dir) => (load_bundle(dir)?, dir.display().to_string()),
+        None => (
+            Engine::load_embedded().context("loading the built-in demo bundle")?,
+            "built-in demo-int8".to_string(),
+        ),
+    };
     let spec = engine.spec();
     println!(
         "bundle {} ({:?}, {:?}, D={} C={} K={} L={}), {} episodes per task family, seed {}",
-        bundle.display(),
+        bundle,
         engine.precision(),
         spec.variant,
         spec.embed_dim,
@@ -218,7 +222,7 @@ fn demo_cmd(
                     "seed": e.seed, "success": e.success, "subtasks_done": e.subtasks_done, "ticks": e.ticks})
             })
             .collect();
-        let doc = serde_json::json!({"bundle": bundle.display().to_string(), "success_rate": report.success_rate(), "episodes": eps});
+        let doc = serde_json::json!({"bundle": bundle, "success_rate": report.success_rate(), "episodes": eps});
         std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")
             .with_context(|| format!("writing {}", path.display()))?;
     }

@@ -77,3 +77,43 @@ fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {
         "max abs action error {err}"
     );
 }
+
+/// The bundle built into the binary is the committed demo-int8, byte for byte in effect: the same
+/// spec and the same actions, tick by tick, on the golden episodes.
+#[test]
+fn built_in_demo_bundle_is_the_committed_demo_int8() {
+    let episodes = common::golden_file(&repo().join("runtime/bundles/golden.safetensors"));
+    let mut disk = Engine::load(&repo().join("runtime/bundles/demo-int8")).unwrap();
+    let mut built_in = Engine::load_embedded().unwrap();
+    assert_eq!(built_in.spec(), disk.spec());
+    assert_eq!(built_in.precision(), Precision::Int8);
+    let ep = &episodes[0];
+    disk.reset(&ep.instruction).unwrap();
+    built_in.reset(&ep.instruction).unwrap();
+    for img in &ep.images {
+        let want = disk.step(img).unwrap().to_vec();
+        assert_eq!(built_in.step(img).unwrap(), want.as_slice());
+    }
+}
+
+/// `dynamind demo` with no `--bundle` needs no file beside the binary: copied into an empty
+/// directory and run from there, it still drives the sim arm (what a user does on the edge box).
+#[test]
+fn a_copied_binary_runs_the_demo_on_its_built_in_bundle() {
+    let dir = tempfile::tempdir().unwrap();
+    let bin = dir.path().join("dynamind");
+    std::fs::copy(env!("CARGO_BIN_EXE_dynamind"), &bin).unwrap();
+    let out = std::process::Command::new(&bin)
+        .args(["demo", "--episodes", "1", "--families", "reach"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("built-in demo-int8"), "{stdout}");
+    assert!(stdout.contains("reach"), "{stdout}");
+}

@@ -8,6 +8,7 @@
 //! heap allocation of its own (what tract allocates inside a run is counted separately, see
 //! [`crate::alloc_probe`]).
 
+mod embedded;
 mod ring;
 pub mod tick;
 
@@ -22,6 +23,7 @@ use dynamind_firmware_config::model::{
     io,
 };
 use sha2::{Digest, Sha256};
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use tract_onnx::prelude::*;
@@ -113,7 +115,12 @@ struct Graph {
 }
 
 impl Graph {
-    fn load(bundle: &Path, spec: &ModelSpec, entry: &GraphEntry) -> Result<Self, EngineError> {
+    fn load(
+        bundle: &Path,
+        files: &dyn Fn(&str) -> Result<Cow<'static, [u8]>, EngineError>,
+        spec: &ModelSpec,
+        entry: &GraphEntry,
+    ) -> Result<Self, EngineError> {
         let role = entry.role;
         let name = role_name(role);
         let berr = |message: String| EngineError::Bundle {
@@ -124,11 +131,7 @@ impl Graph {
         check_io(name, "inputs", &entry.inputs, &want_in).map_err(berr)?;
         check_io(name, "outputs", &entry.outputs, &want_out).map_err(berr)?;
 
-        let file = bundle.join(&entry.file);
-        let bytes = std::fs::read(&file).map_err(|source| EngineError::Io {
-            file: file.clone(),
-            source,
-        })?;
+        let bytes = files(&entry.file)?;
         let digest = hex(&Sha256::digest(&bytes));
         if !digest.eq_ignore_ascii_case(&entry.sha256) {
             return Err(berr(format!(
@@ -142,7 +145,7 @@ impl Graph {
             message: format!("{}: {e:#}", entry.file),
         };
         let mut model = tract_onnx::onnx()
-            .model_for_read(&mut bytes.as_slice())
+            .model_for_read(&mut &bytes[..])
             .map_err(terr)?;
         let outlets = model.input_outlets().map_err(terr)?.to_vec();
         if outlets.len() != want_in.len() {
@@ -360,6 +363,37 @@ impl Engine {
     /// Loads and checks the bundle in `dir` (see the module docs for every check).
     pub fn load(dir: &Path) -> Result<Self, EngineError> {
         let manifest = Manifest::read(dir)?;
+        let read = |name: &str| {
+            let file = dir.join(name);
+            std::fs::read(&file)
+                .map(Cow::Owned)
+                .map_err(|source| EngineError::Io { file, source })
+        };
+        Self::load_parts(dir, manifest, &read)
+    }
+
+    /// Loads the demo bundle built into this binary (`runtime/bundles/demo-int8` at build time),
+    /// with the same checks as [`Engine::load`], so `dynamind demo` runs wherever the binary is
+    /// copied.
+    pub fn load_embedded() -> Result<Self, EngineError> {
+        let label = Path::new(embedded::LABEL);
+        let manifest = Manifest::parse(embedded::MANIFEST, &label.join("manifest.json"))?;
+        let read = |name: &str| {
+            embedded::file(name)
+                .map(Cow::Borrowed)
+                .ok_or_else(|| EngineError::Bundle {
+                    bundle: label.to_path_buf(),
+                    message: format!("{name}: not built into this binary"),
+                })
+        };
+        Self::load_parts(label, manifest, &read)
+    }
+
+    fn load_parts(
+        dir: &Path,
+        manifest: Manifest,
+        files: &dyn Fn(&str) -> Result<Cow<'static, [u8]>, EngineError>,
+    ) -> Result<Self, EngineError> {
         let spec = manifest.spec.clone();
         let berr = |message: String| EngineError::Bundle {
             bundle: dir.to_path_buf(),
@@ -376,10 +410,10 @@ impl Engine {
                 .graph(role)
                 .ok_or_else(|| berr(format!("manifest has no {} graph", role_name(role))))
         };
-        let frame = Graph::load(dir, &spec, need(GraphRole::Frame)?)?;
-        let act = Graph::load(dir, &spec, need(GraphRole::Act)?)?;
+        let frame = Graph::load(dir, files, &spec, need(GraphRole::Frame)?)?;
+        let act = Graph::load(dir, files, &spec, need(GraphRole::Act)?)?;
         let reason = match spec.variant {
-            Variant::Dynamind => Some(Graph::load(dir, &spec, need(GraphRole::Reason)?)?),
+            Variant::Dynamind => Some(Graph::load(dir, files, &spec, need(GraphRole::Reason)?)?),
             Variant::Bc | Variant::LanguageGoal => None,
         };
         let mut engine = Self {
