@@ -22,6 +22,7 @@
 
 pub mod alloc_probe;
 pub mod bench;
+pub mod camera;
 pub mod can;
 pub mod control;
 pub mod demo;
