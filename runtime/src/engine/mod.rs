@@ -117,7 +117,7 @@ struct Graph {
 impl Graph {
     fn load(
         bundle: &Path,
-        files: &dyn Fn(&str) -> Result<Cow<'static, [u8]>, EngineError>,
+        files: &ReadFile<'_>,
         spec: &ModelSpec,
         entry: &GraphEntry,
     ) -> Result<Self, EngineError> {
@@ -260,6 +260,9 @@ impl Graph {
     }
 }
 
+/// Reads one file of a bundle by name (from disk, or from the bytes built into the binary).
+type ReadFile<'a> = dyn Fn(&str) -> Result<Cow<'static, [u8]>, EngineError> + 'a;
+
 fn datum(d: DType) -> DatumType {
     match d {
         DType::U8 => u8::datum_type(),
@@ -392,7 +395,7 @@ impl Engine {
     fn load_parts(
         dir: &Path,
         manifest: Manifest,
-        files: &dyn Fn(&str) -> Result<Cow<'static, [u8]>, EngineError>,
+        files: &ReadFile<'_>,
     ) -> Result<Self, EngineError> {
         let spec = manifest.spec.clone();
         let berr = |message: String| EngineError::Bundle {
