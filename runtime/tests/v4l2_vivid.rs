@@ -166,6 +166,13 @@ fn vivid_colour_bars_arrive_in_order_with_increasing_driver_timestamps() {
         );
         assert!(w[1].sequence > w[0].sequence, "sequence increases: {w:?}");
     }
+    if let Some(hz) = n.frame_rate_hz {
+        let period_us = period_per_sequence_us(&stamps);
+        assert!(
+            (period_us * hz / 1e6 - 1.0).abs() < 0.25,
+            "driver stamps {period_us:.0} µs apart at a reported {hz} Hz"
+        );
+    }
     let last = stamps.last().unwrap();
     // On CLOCK_MONOTONIC, near now (a REALTIME stamp would be decades off). vivid stamps the
     // ideal frame time (stream start + sequence × period), which under emulation runs ahead of
@@ -190,6 +197,42 @@ fn vivid_colour_bars_arrive_in_order_with_increasing_driver_timestamps() {
         if let Err(found) = bars_at_row(&frame, y) {
             panic!("row {y}: {found}");
         }
+    }
+}
+
+/// Driver time per sequence step over `stamps`, µs (robust to frames the driver dropped).
+fn period_per_sequence_us(stamps: &[dynamind_runtime::camera::FrameStamp]) -> f64 {
+    let (a, b) = (stamps[0], stamps[stamps.len() - 1]);
+    (b.monotonic_us - a.monotonic_us) as f64 / f64::from(b.sequence - a.sequence)
+}
+
+#[test]
+fn a_requested_frame_rate_sets_the_drivers_frame_period() {
+    let Some(dev) = vivid_capture() else { return };
+    for hz in [25u32, 10] {
+        let opts = CameraOptions {
+            frame_rate_hz: Some(hz),
+            ..CameraOptions::default()
+        };
+        let mut cam = V4l2Source::open_with(&dev, H, W, &opts).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cam.negotiated().frame_rate_hz, Some(f64::from(hz)));
+        let mut frame = vec![0u8; 3 * H * W];
+        let stamps: Vec<_> = (0..8)
+            .map(|_| {
+                cam.capture_frame(&mut frame)
+                    .unwrap_or_else(|e| panic!("{e}"))
+            })
+            .collect();
+        let period_us = period_per_sequence_us(&stamps);
+        eprintln!(
+            "{hz} Hz: {period_us:.0} µs per sequence step; sequence {:?}",
+            stamps.iter().map(|s| s.sequence).collect::<Vec<_>>()
+        );
+        let want_us = 1e6 / f64::from(hz);
+        assert!(
+            (period_us - want_us).abs() < 0.25 * want_us,
+            "{hz} Hz: {period_us:.0} µs per frame, want {want_us:.0}"
+        );
     }
 }
 

@@ -116,6 +116,9 @@ pub struct CameraOptions {
     pub buffers: u32,
     /// Longest wait for one frame before [`CameraError::Timeout`].
     pub frame_timeout_ms: u32,
+    /// Frame rate to ask for (`VIDIOC_S_PARM`), e.g. the control rate; `None` keeps the
+    /// driver's. A driver that cannot set it keeps its own; [`Negotiated::frame_rate_hz`] says.
+    pub frame_rate_hz: Option<u32>,
 }
 
 impl Default for CameraOptions {
@@ -124,6 +127,7 @@ impl Default for CameraOptions {
             fourcc: *b"YUYV",
             buffers: 4,
             frame_timeout_ms: 2000,
+            frame_rate_hz: None,
         }
     }
 }
@@ -149,7 +153,7 @@ pub struct FrameStamp {
 }
 
 /// What was negotiated with the device at open.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Negotiated {
     /// Driver name (`v4l2_capability.driver`).
     pub driver: String,
@@ -169,6 +173,9 @@ pub struct Negotiated {
     pub range: Range,
     /// Driver buffers granted.
     pub buffers: u32,
+    /// Frame rate the driver reports after open (`timeperframe` inverted); `None` when it does
+    /// not say.
+    pub frame_rate_hz: Option<f64>,
     /// Every pixel format the device offers.
     pub offered: Vec<String>,
 }
@@ -388,6 +395,9 @@ impl V4l2Source {
         )
         .map_err(bad)?;
 
+        let frame_rate_hz =
+            set_frame_rate(fd, opts.frame_rate_hz).map_err(ioctl("VIDIOC_S_PARM"))?;
+
         let mut req = sys::zeroed::<sys::RequestBuffers>();
         req.count = opts.buffers.max(2);
         req.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
@@ -426,6 +436,7 @@ impl V4l2Source {
             matrix,
             range,
             buffers: req.count,
+            frame_rate_hz,
             offered: offered_names,
         };
         Ok(Self {
@@ -608,6 +619,34 @@ fn capture_buffer(index: u32) -> sys::Buffer {
 
 fn pix_zeroed() -> sys::PixFormat {
     sys::pix(&sys::zeroed::<sys::Format>())
+}
+
+/// Asks for `want_hz` frames per second where the driver supports it (else reads the current
+/// rate); returns the rate the driver then reports.
+fn set_frame_rate(
+    fd: std::os::fd::BorrowedFd<'_>,
+    want_hz: Option<u32>,
+) -> Result<Option<f64>, Errno> {
+    let mut p = sys::zeroed::<sys::StreamParm>();
+    p.type_ = sys::BUF_TYPE_VIDEO_CAPTURE;
+    let result = match want_hz.filter(|&hz| hz > 0) {
+        Some(hz) => {
+            p.time_per_frame = [1, hz];
+            sys::s_parm(fd, &mut p)
+        }
+        None => sys::g_parm(fd, &mut p),
+    };
+    match result {
+        Ok(()) => {}
+        // Drivers without frame-rate control (many embedded sensors) do not implement it.
+        Err(Errno::ENOTTY | Errno::EINVAL) => return Ok(None),
+        Err(e) => return Err(e),
+    }
+    let [num, den] = p.time_per_frame;
+    Ok(
+        (p.capability & sys::CAP_TIMEPERFRAME != 0 && num > 0 && den > 0)
+            .then(|| f64::from(den) / f64::from(num)),
+    )
 }
 
 fn enum_formats(fd: std::os::fd::BorrowedFd<'_>) -> Result<Vec<u32>, Errno> {

@@ -169,6 +169,25 @@ pub struct Buffer {
     pub request_fd: u32,
 }
 
+/// `struct v4l2_streamparm` with the `v4l2_captureparm` member spelled out (the union is 200
+/// bytes; the capture member uses the first 40).
+#[repr(C)]
+#[derive(Clone, Copy)]
+pub struct StreamParm {
+    pub type_: u32,
+    pub capability: u32,
+    pub capturemode: u32,
+    /// `timeperframe`: seconds per frame as numerator / denominator.
+    pub time_per_frame: [u32; 2],
+    pub extendedmode: u32,
+    pub readbuffers: u32,
+    pub reserved: [u32; 4],
+    pub rest: [u8; 160],
+}
+
+/// `V4L2_CAP_TIMEPERFRAME`: the driver honours `timeperframe` in `VIDIOC_S_PARM`.
+pub const CAP_TIMEPERFRAME: u32 = 0x1000;
+
 // Sizes from `sizeof` in C (x86_64 and aarch64 headers agree): a mismatch would make the kernel
 // refuse the request, so pin them here where the compiler says it first.
 const _: () = assert!(std::mem::size_of::<Capability>() == 104);
@@ -178,6 +197,8 @@ const _: () = assert!(std::mem::size_of::<PixFormat>() == 48);
 const _: () = assert!(std::mem::size_of::<Format>() == 208);
 const _: () = assert!(std::mem::size_of::<RequestBuffers>() == 20);
 const _: () = assert!(std::mem::size_of::<Buffer>() == 88);
+const _: () = assert!(std::mem::size_of::<StreamParm>() == 204);
+const _: () = assert!(std::mem::offset_of!(StreamParm, time_per_frame) == 12);
 const _: () = assert!(std::mem::offset_of!(Buffer, timestamp) == 24);
 const _: () = assert!(std::mem::offset_of!(Buffer, sequence) == 56);
 const _: () = assert!(std::mem::offset_of!(Buffer, m) == 64);
@@ -215,6 +236,7 @@ impl Plain for FrmSizeEnum {}
 impl Plain for Format {}
 impl Plain for RequestBuffers {}
 impl Plain for Buffer {}
+impl Plain for StreamParm {}
 
 mod raw {
     use super::*;
@@ -226,6 +248,8 @@ mod raw {
     nix::ioctl_readwrite!(qbuf, b'V', 15, Buffer);
     nix::ioctl_readwrite!(dqbuf, b'V', 17, Buffer);
     nix::ioctl_write_ptr!(streamon, b'V', 18, i32);
+    nix::ioctl_readwrite!(g_parm, b'V', 21, StreamParm);
+    nix::ioctl_readwrite!(s_parm, b'V', 22, StreamParm);
     nix::ioctl_write_ptr!(streamoff, b'V', 19, i32);
     nix::ioctl_readwrite!(enum_framesizes, b'V', 74, FrmSizeEnum);
 }
@@ -280,6 +304,16 @@ wrap!(
     /// `VIDIOC_DQBUF` (EAGAIN on a non-blocking fd with no filled buffer).
     dqbuf,
     Buffer
+);
+wrap!(
+    /// `VIDIOC_G_PARM`.
+    g_parm,
+    StreamParm
+);
+wrap!(
+    /// `VIDIOC_S_PARM`.
+    s_parm,
+    StreamParm
 );
 wrap!(
     /// `VIDIOC_ENUM_FRAMESIZES`.
@@ -404,6 +438,8 @@ mod tests {
         assert_eq!(rw(17, std::mem::size_of::<Buffer>()), 0xc058_5611);
         assert_eq!(rw(74, std::mem::size_of::<FrmSizeEnum>()), 0xc02c_564a);
         assert_eq!(request_code_write!(b'V', 18, 4) as u32, 0x4004_5612);
+        assert_eq!(rw(21, std::mem::size_of::<StreamParm>()), 0xc0cc_5615);
+        assert_eq!(rw(22, std::mem::size_of::<StreamParm>()), 0xc0cc_5616);
     }
 
     #[test]
