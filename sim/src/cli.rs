@@ -114,6 +114,21 @@ enum Command {
         /// Stop after this many seconds (default: run until a signal).
         #[arg(long)]
         duration_s: Option<f64>,
+        /// Publish the camera's view of the world on this Unix socket after every world step
+        /// (`dynamind run --sim-camera PATH` reads it).
+        #[arg(long)]
+        camera_socket: Option<PathBuf>,
+        /// Lockstep: step the world by this many milliseconds once per command set received,
+        /// instead of by the real time elapsed (reproducible under emulation). Use the rate the
+        /// episode was defined at (the demo: 50 ms).
+        #[arg(long)]
+        lockstep_step_ms: Option<f64>,
+        /// The scene, task and length of `dynamind demo --seed SEED`'s episode INDEX of FAMILY
+        /// (`SEED:FAMILY:INDEX`, e.g. `1000:reach:3`; overrides --task and --seed). With
+        /// --lockstep-step-ms the episode ends after its step budget or on success, and its outcome
+        /// is printed as `EPISODE ticks=… success=… subtasks_done=…`.
+        #[arg(long)]
+        demo_episode: Option<String>,
     },
 }
 
@@ -133,6 +148,24 @@ fn families(names: &[String]) -> Result<Vec<TaskFamily>> {
         bail!("--tasks: give at least one task family");
     }
     Ok(v)
+}
+
+/// `SEED:FAMILY:INDEX` → the demo's episode.
+fn parse_demo_episode(spec: &str) -> Result<dynamind_sim::env::DemoEpisode> {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let [seed, family, index] = parts[..] else {
+        bail!("--demo-episode {spec:?}: expected SEED:FAMILY:INDEX, e.g. 1000:reach:3");
+    };
+    let seed: u64 = seed
+        .parse()
+        .with_context(|| format!("--demo-episode {spec:?}: seed {seed:?} is not a whole number"))?;
+    let family: TaskFamily = family
+        .parse()
+        .with_context(|| format!("--demo-episode {spec:?}: family"))?;
+    let index: usize = index.parse().with_context(|| {
+        format!("--demo-episode {spec:?}: index {index:?} is not a whole number")
+    })?;
+    Ok(dynamind_sim::env::DemoEpisode::new(seed, family, index))
 }
 
 /// Parse the command line and run the subcommand.
@@ -254,11 +287,31 @@ pub fn run() -> Result<ExitCode> {
             task,
             seed,
             duration_s,
+            camera_socket,
+            lockstep_step_ms,
+            demo_episode,
         } => {
             let cfg = dynamind_firmware_config::load::load(&config)?;
-            let task = Task::from_id(&task).context("--task")?;
+            let (task, seed, episode_max_ticks) = match demo_episode.as_deref() {
+                Some(spec) => {
+                    let ep = parse_demo_episode(spec)?;
+                    eprintln!(
+                        "dynamind-sim firmware: demo episode {spec}: task {}, world seed {}, {} ticks at most, instruction {:?}",
+                        ep.task.id(),
+                        ep.world_seed,
+                        ep.max_ticks(),
+                        ep.instruction()
+                    );
+                    let max = ep.max_ticks();
+                    (ep.task, ep.world_seed, Some(max))
+                }
+                None => (Task::from_id(&task).context("--task")?, seed, None),
+            };
             if let Some(d) = duration_s.filter(|d| !(*d > 0.0 && d.is_finite())) {
                 bail!("--duration-s {d} must be a positive number of seconds");
+            }
+            if let Some(ms) = lockstep_step_ms.filter(|ms| !(*ms > 0.0 && *ms <= 1000.0)) {
+                bail!("--lockstep-step-ms {ms} is out of range; allowed: above 0 up to 1000");
             }
             let stop = Arc::new(AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -278,7 +331,20 @@ pub fn run() -> Result<ExitCode> {
                 cfg.arm.joints.len(),
                 cfg.control.rate_hz
             );
-            let report = dynamind_sim::socketcan_loop::run(&cfg, &iface, &mut world, &stop)?;
+            let mut camera = camera_socket
+                .as_deref()
+                .map(|p| {
+                    dynamind_sim::camera_stream::CameraServer::bind(p, Camera::default())
+                        .with_context(|| format!("--camera-socket {}", p.display()))
+                })
+                .transpose()?;
+            let opts = dynamind_sim::socketcan_loop::LoopOptions {
+                lockstep_dt_s: lockstep_step_ms.map(|ms| (ms / 1000.0) as f32),
+                camera: camera.as_mut(),
+                episode_max_ticks: episode_max_ticks.filter(|_| lockstep_step_ms.is_some()),
+            };
+            let report =
+                dynamind_sim::socketcan_loop::run_with(&cfg, &iface, &mut world, &stop, opts)?;
             println!("{report}");
             Ok(ExitCode::SUCCESS)
         }

@@ -15,6 +15,50 @@ pub fn max_steps(task: &Task) -> usize {
     60 + 90 * task.subtasks.len()
 }
 
+/// One episode of the evaluation layout `dynamind demo` and `dynamind-train eval` share.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoEpisode {
+    /// The task.
+    pub task: Task,
+    /// The world (layout) seed.
+    pub world_seed: u64,
+    /// The instruction phrasing (a seen one).
+    pub phrasing: usize,
+}
+
+impl DemoEpisode {
+    /// Episode `index` of `family` for base seed `seed`: stream `i = family_index · 1000 + index`
+    /// gives `s = derive_seed(seed, i)`; the task is `Task::sample(family, Rng(s))`, the world seed
+    /// is `s`, the phrasing that rng's next `below(HELD_OUT_FROM)`.
+    pub fn new(seed: u64, family: crate::tasks::TaskFamily, index: usize) -> Self {
+        use crate::rng::{Rng, derive_seed};
+        use crate::tasks::{HELD_OUT_FROM, TaskFamily};
+        let fi = TaskFamily::ALL
+            .iter()
+            .position(|x| *x == family)
+            .unwrap_or(0) as u64;
+        let s = derive_seed(seed, fi * 1000 + index as u64);
+        let mut rng = Rng::new(s);
+        let task = Task::sample(family, &mut rng);
+        let phrasing = rng.below(HELD_OUT_FROM);
+        Self {
+            task,
+            world_seed: s,
+            phrasing,
+        }
+    }
+
+    /// The instruction text.
+    pub fn instruction(&self) -> String {
+        self.task.instruction(self.phrasing)
+    }
+
+    /// The step budget ([`max_steps`]).
+    pub fn max_ticks(&self) -> usize {
+        max_steps(&self.task)
+    }
+}
+
 /// An action that cannot be applied.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[non_exhaustive]

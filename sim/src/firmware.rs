@@ -286,6 +286,23 @@ impl Firmware {
     /// advance `world` by the time since the previous tick (real motor time), then emit feedback,
     /// the heartbeat when due, and queued faults through `emit(id, payload)`.
     pub fn tick(&mut self, now_us: u64, world: &mut World, emit: &mut dyn FnMut(u32, &[u8])) {
+        let dt_s = self.last_tick_us.map_or(0.0, |t| {
+            now_us.saturating_sub(t).min(1_000_000) as f32 * 1e-6
+        });
+        self.tick_with_dt(now_us, dt_s, world, emit);
+    }
+
+    /// Like [`Firmware::tick`], but the world advances by `dt_s` whatever the time since the last
+    /// tick: lockstep runs step it once per command set (a fixed `dt_s`) and tick with `dt_s = 0`
+    /// in between, so liveness, feedback and heartbeats stay on real time while the trajectory
+    /// does not depend on it.
+    pub fn tick_with_dt(
+        &mut self,
+        now_us: u64,
+        dt_s: f32,
+        world: &mut World,
+        emit: &mut dyn FnMut(u32, &[u8]),
+    ) {
         self.stats.ticks += 1;
         let alive = self.heartbeat_alive(now_us);
         if self.alive && !alive {
@@ -330,9 +347,6 @@ impl Firmware {
                 }
             }
         }
-        let dt_s = self.last_tick_us.map_or(0.0, |t| {
-            now_us.saturating_sub(t).min(1_000_000) as f32 * 1e-6
-        });
         self.last_tick_us = Some(now_us);
         world.step(dt_s);
         self.emit_feedback(world, emit);

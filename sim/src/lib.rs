@@ -18,7 +18,8 @@
 //!   reader.
 //! * [`firmware`]: [`firmware::Firmware`], the in-process arm firmware stand-in speaking the native
 //!   CAN protocol of `dynamind_firmware_config::protocol`; [`socketcan_loop`] runs it on a SocketCAN
-//!   interface (the `dynamind-sim firmware` command).
+//!   interface (the `dynamind-sim firmware` command), optionally in lockstep with the controller's
+//!   commands and publishing its camera over [`camera_stream`].
 //! * [`render`]: PNG strips and GIF animations of episodes.
 //!
 //! Actions everywhere are `joints + 1` floats: absolute joint position targets (rad), then the
@@ -28,6 +29,7 @@
 
 pub mod arm;
 pub mod camera;
+pub mod camera_stream;
 pub mod dataset;
 pub mod env;
 pub mod expert;
