@@ -4,12 +4,14 @@ use anyhow::{Context as _, bail};
 use clap::{Parser, Subcommand};
 use dynamind_firmware_config::DeviceConfig;
 use dynamind_runtime::can::recorder::{self, Recorder};
+use dynamind_runtime::can::shared::SharedBus;
 use dynamind_runtime::can::virtual_bus::VirtualBus;
 use dynamind_runtime::can::{Bus, Frame};
-use dynamind_runtime::control::{ControlLoop, MonotonicClock, SimClock, percentile_us};
+use dynamind_runtime::control::{ControlLoop, MonotonicClock, Pacing, SimClock, percentile_us};
 use dynamind_runtime::demo::{self, DemoOptions};
 use dynamind_runtime::engine::Engine;
-use dynamind_runtime::frames::{FrameRing, FrameSource, PngDirSource};
+use dynamind_runtime::frames::{FrameRing, FrameSource, PngDirSource, SimCameraStream};
+use dynamind_runtime::heartbeat::{self, LoopStatus};
 use dynamind_sim::tasks::TaskFamily;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -62,8 +64,19 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
         /// Directory of PNG camera frames (read in name order, looped), until a V4L2 source exists.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "sim_camera")]
         frames: Option<PathBuf>,
+        /// The sim firmware's camera: the Unix socket of `dynamind-sim firmware --camera-socket`
+        /// (waits up to 60 s for it); the run ends when its stream ends (the episode is over).
+        #[arg(long)]
+        sim_camera: Option<PathBuf>,
+        /// Follow this instruction instead of the config's `model.instruction`.
+        #[arg(long)]
+        instruction: Option<String>,
+        /// What starts a tick: `clock` (every 1/rate_hz s) or `camera` (each new frame; without
+        /// one for 1/rate_hz s the loop ticks anyway and holds).
+        #[arg(long, default_value = "clock", value_parser = ["clock", "camera"])]
+        pace: String,
         /// Stop after this many ticks (default: until SIGINT/SIGTERM).
         #[arg(long)]
         ticks: Option<u64>,
@@ -131,10 +144,26 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Run {
             config,
             frames,
+            sim_camera,
+            instruction,
+            pace,
             ticks,
             candump,
             trace,
-        } => run_cmd(&config, frames, ticks, candump, trace),
+        } => {
+            // (clap refuses both at once.)
+            let source = match (frames, sim_camera) {
+                (Some(dir), _) => Some(CameraChoice::PngDir(dir)),
+                (None, Some(sock)) => Some(CameraChoice::SimStream(sock)),
+                (None, None) => None,
+            };
+            let pacing = if pace == "camera" {
+                Pacing::Camera
+            } else {
+                Pacing::Clock
+            };
+            run_cmd(&config, source, instruction, pacing, ticks, candump, trace)
+        }
         Command::Check { config } => check_cmd(&config),
         Command::Replay { file, config, send } => replay_cmd(&file, config.as_deref(), send),
         Command::Bench(args) => dynamind_runtime::bench::run_cli(&args),
@@ -400,32 +429,58 @@ fn open_socketcan(cfg: &DeviceConfig) -> anyhow::Result<VirtualBus> {
     )
 }
 
+/// Where `dynamind run` gets its frames.
+enum CameraChoice {
+    /// `--frames DIR`.
+    PngDir(PathBuf),
+    /// `--sim-camera SOCKET`.
+    SimStream(PathBuf),
+}
+
 fn run_cmd(
     config: &Path,
-    frames: Option<PathBuf>,
+    camera: Option<CameraChoice>,
+    instruction: Option<String>,
+    pacing: Pacing,
     ticks: Option<u64>,
     candump: Option<PathBuf>,
     trace: Option<PathBuf>,
 ) -> anyhow::Result<ExitCode> {
     let (cfg, bundle) = load_config(config)?;
-    let mut engine = engine_for(&cfg, &bundle)?;
-    let Some(frames) = frames else {
-        bail!(
-            "no camera: pass --frames DIR (a directory of PNG frames); the V4L2 source is its own issue"
-        );
+    let Some(camera) = camera else {
+        bail!("no camera: pass --frames DIR (a directory of PNG frames) or --sim-camera SOCKET");
     };
+    let mut engine = engine_for(&cfg, &bundle)?;
+    // Warm up: the first run of each graph is several times slower (lazy initialisation, cold
+    // caches), and on the arm it would be a missed deadline. One step on a blank frame, then a
+    // reset, so the first real tick starts from empty rings.
+    engine
+        .step(&vec![0u8; engine.image_len()])
+        .context("warm-up step on a blank frame")?;
+    let text = instruction
+        .as_deref()
+        .unwrap_or(cfg.model.instruction.as_str());
+    engine
+        .reset(text)
+        .with_context(|| format!("instruction {text:?}"))?;
     let spec = engine.spec();
-    let mut source = PngDirSource::open(
-        &frames,
+    let (h, w) = (
         usize::from(spec.image_height),
         usize::from(spec.image_width),
-        true,
-    )?;
-    // Fail on a bad first frame now, not inside the loop.
-    let mut probe = vec![0u8; engine.image_len()];
-    source
-        .capture(&mut probe)
-        .context("reading the first frame")?;
+    );
+    let mut source: Box<dyn FrameSource + Send> = match &camera {
+        CameraChoice::PngDir(dir) => {
+            let mut s = PngDirSource::open(dir, h, w, true)?;
+            // Fail on a bad first frame now, not inside the loop.
+            let mut probe = vec![0u8; engine.image_len()];
+            s.capture(&mut probe).context("reading the first frame")?;
+            Box::new(s)
+        }
+        CameraChoice::SimStream(sock) => Box::new(
+            SimCameraStream::connect(sock, h, w, std::time::Duration::from_secs(60))
+                .context("--sim-camera")?,
+        ),
+    };
     let bus = open_socketcan(&cfg)?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -439,15 +494,27 @@ fn run_cmd(
     let mut ring = FrameRing::new(engine.image_len());
     let (mut writer, mut reader) = ring.split();
     let capture_failed = AtomicBool::new(false);
+    let camera_ended = AtomicBool::new(false);
+    let status = Arc::new(LoopStatus::new());
+    let hb_stop = AtomicBool::new(false);
     let stats = std::thread::scope(|s| -> anyhow::Result<_> {
         let stop_ref = &stop;
         let failed = &capture_failed;
+        let ended = &camera_ended;
         s.spawn(move || {
             let mut clock = MonotonicClock::new();
             use dynamind_runtime::control::Clock as _;
+            let paced = source.paced();
             while !stop_ref.load(Ordering::Relaxed) {
                 let t = clock.now_us() + 1;
-                match writer.write(t, |b| source.capture(b).map(|_| ())) {
+                let mut more = true;
+                match writer.write(t, |b| source.capture(b).map(|m| more = m)) {
+                    Ok(_) if !more => {
+                        // The end of a finite stream (the sim's episode is over): stop the arm.
+                        ended.store(true, Ordering::Relaxed);
+                        stop_ref.store(true, Ordering::Relaxed);
+                        return;
+                    }
                     Ok(_) => {}
                     Err(e) => {
                         eprintln!("dynamind: camera: {e:#}; holding");
@@ -455,46 +522,79 @@ fn run_cmd(
                         return;
                     }
                 }
-                std::thread::sleep(period);
+                if !paced {
+                    std::thread::sleep(period);
+                }
             }
         });
-        let bus: Box<dyn Bus + '_> = match candump_out.as_mut() {
+        let bus: Box<dyn Bus + Send + '_> = match candump_out.as_mut() {
             Some(w) => Box::new(Recorder::new(bus, w, &iface)),
             None => Box::new(bus),
         };
-        let mut lp = ControlLoop::new(&cfg, bus, &mut engine);
+        // One bus, two senders: the loop and the heartbeat thread, both through the recorder.
+        let shared = SharedBus::new(bus);
+        let mut hb_bus = shared.handle();
+        let hb_status = Arc::clone(&status);
+        let (cfg_ref, hb_stop_ref) = (&cfg, &hb_stop);
+        let hb = s.spawn(move || {
+            heartbeat::run(
+                cfg_ref,
+                &hb_status,
+                &mut hb_bus,
+                &mut MonotonicClock::new(),
+                hb_stop_ref,
+            )
+        });
+        let mut lp =
+            ControlLoop::new(&cfg, shared, &mut engine).with_heartbeat_thread(Arc::clone(&status));
         if let Some(t) = trace_out {
             lp = lp.with_trace(t);
         }
         let mut clock = MonotonicClock::new();
-        lp.run(&mut clock, &mut reader, &stop, ticks);
+        lp.run_paced(pacing, &mut clock, &mut reader, &stop, ticks);
         if !stop.load(Ordering::Relaxed) {
             // Reached --ticks: stop the arm the same way a signal does.
             lp.shutdown(&mut clock);
         }
         stop.store(true, Ordering::Relaxed);
+        hb_stop.store(true, Ordering::Relaxed);
+        let _ = hb.join();
         let lat = lp.latencies_us().to_vec();
-        Ok((*lp.stats(), lat, reader.stale(), reader.dropped()))
+        Ok((
+            *lp.stats(),
+            lat,
+            reader.stale(),
+            reader.dropped(),
+            reader.taken(),
+        ))
     })?;
     if let Some(mut w) = candump_out {
         w.flush().context("writing the candump log")?;
     }
-    let (st, lat, stale, dropped) = stats;
+    let (st, lat, stale, dropped, taken) = stats;
     println!(
-        "ticks {}, late {}, skipped periods {}, no-frame {}, stale frames {stale}, dropped frames {dropped}, feedback-timeout ticks {}, e-stops {}, malformed {}, sent {}, send errors {}; tick µs p50 {} p99 {} max {}",
+        "ticks {}, late {}, skipped periods {}, no-frame {}, frames used {taken}, stale frames {stale}, dropped frames {dropped}, feedback-timeout ticks {}, bus-down ticks {}, e-stops {} ({} stopped a tick's commands), malformed {}, sent {}, send errors {}; heartbeats {} (send errors {}, loop stalls {}); tick µs p50 {} p99 {} max {}",
         st.ticks,
         st.late_ticks,
         st.skipped_periods,
         st.no_frame_ticks,
         st.feedback_timeout_ticks,
+        st.bus_down_ticks,
         st.estops,
+        st.estops_before_send,
         st.malformed_frames,
         st.frames_sent,
         st.send_errors,
+        status.beats() + st.heartbeats,
+        status.send_errors(),
+        status.stalls(),
         percentile_us(&lat, 50.0),
         percentile_us(&lat, 99.0),
         percentile_us(&lat, 100.0)
     );
+    if camera_ended.load(Ordering::Relaxed) {
+        println!("the camera stream ended: stopped");
+    }
     if capture_failed.load(Ordering::Relaxed) {
         bail!("the camera failed during the run (see above)");
     }

@@ -14,11 +14,19 @@
 //! - an e-stop frame (or anything malformed on the e-stop id) → latched stop: disable frames every
 //!   tick until an explicit reset frame, then re-synchronise on the measured positions;
 //! - a stop request (SIGINT/SIGTERM in `run`) → one hold, then disable frames, then return;
-//! - the controller heartbeat goes out every `heartbeat_period_ms`, carrying the loop's state.
+//! - the bus down (interface down, bus-off) → hold, without running the policy, until a send gets
+//!   through again; then an `InterfaceDown`/`BusOff` warning (detail = ticks held) reports it;
+//! - the controller heartbeat goes out every `heartbeat_period_ms`, carrying the loop's state:
+//!   from the tick on simulated time (demo, tests), or, with [`ControlLoop::with_heartbeat_thread`],
+//!   from [`crate::heartbeat`]'s thread, which beats only while this loop makes progress.
+//!
+//! Every tick takes a last look at the bus right before it sends: an e-stop that arrived while the
+//! engine ran turns this tick's commands into disable frames, not one more move.
 
 use crate::can::{Bus, BusErrorKind, Frame};
 use crate::engine::{Engine, EngineError, StepInfo};
 use crate::frames::FrameReader;
+use crate::heartbeat::LoopStatus;
 use crate::safety::{Command, SafetyFilter, Verdict};
 use dynamind_firmware_config::config::CanMode;
 use dynamind_firmware_config::protocol::{
@@ -29,6 +37,7 @@ use dynamind_firmware_config::{DeviceConfig, MAX_JOINTS};
 use std::cell::Cell;
 use std::io::Write;
 use std::rc::Rc;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -183,6 +192,16 @@ impl Mode {
     }
 }
 
+/// How [`ControlLoop::run_paced`] starts its ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pacing {
+    /// On absolute deadlines at `control.rate_hz`.
+    Clock,
+    /// Each new camera frame starts a tick (a camera that triggers the loop, or the sim camera
+    /// stepping in lockstep); without a frame for one control period the loop ticks anyway.
+    Camera,
+}
+
 /// Counters of everything the loop did or refused (all `u64`, no allocation).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct Stats {
@@ -218,8 +237,12 @@ pub struct Stats {
     pub send_errors: u64,
     /// Receive errors.
     pub recv_errors: u64,
-    /// Heartbeats sent.
+    /// Heartbeats sent by the loop itself (inline mode, and the final one at shutdown).
     pub heartbeats: u64,
+    /// Ticks held because the bus was down (interface down or bus-off).
+    pub bus_down_ticks: u64,
+    /// E-stops that arrived during a tick's work and stopped its commands (the last look).
+    pub estops_before_send: u64,
 }
 
 /// What one tick did (for traces, tests and the demo).
@@ -314,6 +337,12 @@ pub struct ControlLoop<'c, B: Bus, P: Policy> {
     sequence: u8,
     heartbeat_sequence: u8,
     next_heartbeat_us: u64,
+    /// Set by [`ControlLoop::with_heartbeat_thread`]: the thread beats, the loop publishes.
+    status: Option<Arc<LoopStatus>>,
+    /// The last send or receive found the bus down (interface down / bus-off): hold.
+    bus_down: Option<BusErrorKind>,
+    /// Ticks held since the bus went down.
+    bus_down_ticks: u32,
     stats: Stats,
     latencies_us: Vec<u32>,
     trace: Option<Box<dyn Write + 'c>>,
@@ -337,6 +366,9 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             sequence: 0,
             heartbeat_sequence: 0,
             next_heartbeat_us: 0,
+            status: None,
+            bus_down: None,
+            bus_down_ticks: 0,
             stats: Stats::default(),
             latencies_us: Vec::with_capacity(LATENCY_SAMPLES),
             trace: None,
@@ -346,6 +378,16 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
     /// Writes one JSON line per tick to `out`.
     pub fn with_trace(mut self, out: impl Write + 'c) -> Self {
         self.trace = Some(Box::new(out));
+        self
+    }
+
+    /// Hands the heartbeat to a [`crate::heartbeat::run`] thread reading `status`: the loop then
+    /// publishes its state and progress there instead of sending heartbeats from the tick (it still
+    /// sends the final one at shutdown, numbered from `status`).
+    pub fn with_heartbeat_thread(mut self, status: Arc<LoopStatus>) -> Self {
+        status.publish(self.node_state());
+        status.mark_progress();
+        self.status = Some(status);
         self
     }
 
@@ -388,6 +430,21 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         stop: &AtomicBool,
         max_ticks: Option<u64>,
     ) {
+        self.run_paced(Pacing::Clock, clock, frames, stop, max_ticks)
+    }
+
+    /// Like [`ControlLoop::run`], with the ticks paced by `pacing`.
+    pub fn run_paced(
+        &mut self,
+        pacing: Pacing,
+        clock: &mut impl Clock,
+        frames: &mut FrameReader<'_>,
+        stop: &AtomicBool,
+        max_ticks: Option<u64>,
+    ) {
+        if pacing == Pacing::Camera {
+            return self.run_on_frames(clock, frames, stop, max_ticks);
+        }
         let period = u64::from(self.cfg.control.period_us());
         let start = clock.now_us();
         let mut k: u64 = 0;
@@ -413,6 +470,41 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         }
     }
 
+    /// Camera pacing: each new frame starts a tick; without one for a control period, the loop
+    /// ticks anyway (and holds), so feedback timeouts and e-stops are still acted on.
+    fn run_on_frames(
+        &mut self,
+        clock: &mut impl Clock,
+        frames: &mut FrameReader<'_>,
+        stop: &AtomicBool,
+        max_ticks: Option<u64>,
+    ) {
+        let period = u64::from(self.cfg.control.period_us());
+        // Poll for the frame in small sleeps: no lock, no allocation; 1 ms is far below a tick.
+        const POLL_US: u64 = 1000;
+        let mut k: u64 = 0;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                self.shutdown(clock);
+                return;
+            }
+            if max_ticks.is_some_and(|m| k >= m) {
+                return;
+            }
+            let waited_from = clock.now_us();
+            while !frames.has_new()
+                && !stop.load(Ordering::Relaxed)
+                && clock.now_us() < waited_from + period
+            {
+                let t = clock.now_us() + POLL_US;
+                clock.sleep_until_us(t);
+            }
+            let scheduled = clock.now_us();
+            self.tick(scheduled, clock, frames);
+            k += 1;
+        }
+    }
+
     /// One tick scheduled at `scheduled_us`: read bus → frame → step → safety → send.
     pub fn tick(
         &mut self,
@@ -423,6 +515,9 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         let start = clock.now_us();
         let deadline = scheduled_us + u64::from(self.cfg.control.deadline_budget_us);
         self.stats.ticks += 1;
+        if let Some(s) = &self.status {
+            s.mark_progress();
+        }
         self.bus.set_tick_deadline(clock.instant_at(deadline));
 
         // 1. Everything the bus has for us: decode, then act on it.
@@ -430,6 +525,7 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
 
         // 2. Which mode this tick runs in.
         self.mode = self.decide_mode(start);
+        self.publish();
 
         // 3. Newest frame → engine → safety filter (only when the policy is in control).
         let mut verdict = None;
@@ -468,14 +564,36 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                     self.count_verdict(v);
                 }
             }
-            Mode::Holding => {}
+            Mode::Holding => {
+                if self.bus_down.is_some() {
+                    self.stats.bus_down_ticks += 1;
+                    self.bus_down_ticks = self.bus_down_ticks.saturating_add(1);
+                }
+            }
             Mode::EStopped => self.stats.estop_ticks += 1,
             Mode::WaitingForFeedback | Mode::ShutDown => command = None,
         }
 
-        // 4. Heartbeat on its own period, before the commands: firmware that just (re)gained our
-        // heartbeat then accepts this tick's commands.
-        if start >= self.next_heartbeat_us {
+        // 4. The last look before acting: the engine may have run for a while, and an e-stop that
+        // came in meanwhile must stop this tick's commands, not the next tick's.
+        if !self.estop_latched {
+            self.receive(clock.now_us());
+            if self.estop_latched {
+                self.stats.estops_before_send += 1;
+                self.stats.estop_ticks += 1;
+                self.mode = Mode::EStopped;
+                verdict = None;
+                command = self.last_safe;
+                self.publish();
+            }
+        }
+
+        // Whether this tick starts with the bus down: its first successful send ends the outage.
+        let was_down = self.bus_down;
+
+        // 5. Heartbeat on its own period, before the commands: firmware that just (re)gained our
+        // heartbeat then accepts this tick's commands. With a heartbeat thread, it beats instead.
+        if self.status.is_none() && start >= self.next_heartbeat_us {
             self.send_heartbeat();
             let hb = u64::from(self.cfg.control.heartbeat_period_ms) * 1000;
             // Absolute schedule, no drift; skip missed beats rather than bursting.
@@ -489,14 +607,32 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             }
         }
 
-        // 5. Send: the command (or hold), or disable frames while e-stopped.
+        // 6. Send: the command (or hold), or disable frames while e-stopped.
         match (self.mode, command) {
-            (Mode::EStopped, Some(cmd)) => self.send_command(&cmd, false),
+            (Mode::EStopped, Some(cmd)) => {
+                self.send_command(&cmd, false);
+            }
             (Mode::Running | Mode::Holding, Some(cmd)) => {
-                self.send_command(&cmd, true);
-                self.last_safe = Some(cmd);
+                let heard = self.send_command(&cmd, true);
+                // Only a command the arm got is the base of the next step limit and the hold.
+                if heard {
+                    self.last_safe = Some(cmd);
+                }
             }
             _ => {}
+        }
+        if let (Some(kind), None) = (was_down, self.bus_down) {
+            // Back on the bus: say what happened while nothing could be said.
+            let code = if kind == BusErrorKind::BusOff {
+                FaultCode::BusOff
+            } else {
+                FaultCode::InterfaceDown
+            };
+            self.send_fault(Severity::Warning, code, self.bus_down_ticks);
+            self.bus_down_ticks = 0;
+        }
+        if let Some(s) = &self.status {
+            s.mark_progress();
         }
 
         let work_us = clock.now_us().saturating_sub(start);
@@ -527,13 +663,35 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
     /// fault and a final heartbeat.
     pub fn shutdown(&mut self, clock: &mut impl Clock) {
         let _ = clock.now_us();
+        self.mode = Mode::ShutDown;
+        self.publish();
         if let Some(cmd) = self.last_safe {
-            self.send_command(&cmd, true);
+            // No enable frame while an e-stop is latched: only the disable.
+            if !self.estop_latched {
+                self.send_command(&cmd, true);
+            }
             self.send_command(&cmd, false);
         }
         self.send_fault(Severity::Info, FaultCode::Shutdown, 0);
-        self.mode = Mode::ShutDown;
         self.send_heartbeat();
+        if let Some(s) = &self.status {
+            s.finish();
+        }
+    }
+
+    /// The state the heartbeat reports: a latched e-stop wins over every mode, shutdown included.
+    fn node_state(&self) -> NodeState {
+        if self.estop_latched {
+            NodeState::EStopped
+        } else {
+            self.mode.node_state()
+        }
+    }
+
+    fn publish(&self) {
+        if let Some(s) = &self.status {
+            s.publish(self.node_state());
+        }
     }
 
     fn receive(&mut self, now_us: u64) {
@@ -545,8 +703,11 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                     self.apply(now_us, incoming);
                 }
                 Ok(None) => break,
-                Err(_) => {
+                Err(e) => {
                     self.stats.recv_errors += 1;
+                    if matches!(e.kind(), BusErrorKind::BusOff | BusErrorKind::InterfaceDown) {
+                        self.bus_down = Some(e.kind());
+                    }
                     break;
                 }
             }
@@ -605,6 +766,10 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             }
             return Mode::Holding;
         }
+        if self.bus_down.is_some() {
+            // The arm cannot hear us: never let the policy move ahead of what it last received.
+            return Mode::Holding;
+        }
         Mode::Running
     }
 
@@ -634,8 +799,10 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         }
     }
 
-    fn send_command(&mut self, cmd: &Command, enable: bool) {
+    /// Sends one command (every joint, then the gripper); true if every frame went out.
+    fn send_command(&mut self, cmd: &Command, enable: bool) -> bool {
         use dynamind_firmware_config::protocol::JointCommandRepr;
+        let mut all = true;
         let sequence = self.sequence;
         self.sequence = self.sequence.wrapping_add(1);
         for (i, j) in self.cfg.arm.joints.iter().enumerate() {
@@ -646,24 +813,30 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                 sequence,
                 enable,
             };
-            self.send(Message::JointCommand {
+            all &= self.send(Message::JointCommand {
                 joint: i as u8,
                 repr,
             });
         }
         let g = &self.cfg.arm.gripper;
-        self.send(Message::GripperCommand(GripperCommandRepr {
+        all &= self.send(Message::GripperCommand(GripperCommandRepr {
             opening_um: mm_to_um(cmd.gripper_mm),
             effort_cn: n_to_cn(g.max_effort_n),
             sequence,
             enable,
         }));
+        all
     }
 
     fn send_heartbeat(&mut self) {
+        let sequence = match &self.status {
+            // One sequence across the thread's beats and this one.
+            Some(s) => s.next_sequence(),
+            None => self.heartbeat_sequence,
+        };
         let repr = HeartbeatRepr {
-            sequence: self.heartbeat_sequence,
-            state: self.mode.node_state(),
+            sequence,
+            state: self.node_state(),
         };
         self.heartbeat_sequence = self.heartbeat_sequence.wrapping_add(1);
         self.stats.heartbeats += 1;
@@ -679,27 +852,34 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         }));
     }
 
-    fn send(&mut self, msg: Message) {
+    /// Sends one message; true if the bus took it.
+    fn send(&mut self, msg: Message) -> bool {
         let mut buf = [0u8; MAX_PAYLOAD];
         let Some((id, len)) = msg.encode(self.cfg, &mut buf) else {
-            return;
+            return false;
         };
         let id = crate::can::make_id(id, self.cfg.extended_ids());
         let frame = id.and_then(|id| match self.cfg.can.mode {
             CanMode::Classic => Frame::classic(id, &buf[..len]),
             CanMode::Fd => Frame::fd(id, &buf[..len]),
         });
-        let Some(frame) = frame else { return };
+        let Some(frame) = frame else { return false };
         match self.bus.send(&frame) {
-            Ok(()) => self.stats.frames_sent += 1,
+            Ok(()) => {
+                self.stats.frames_sent += 1;
+                self.bus_down = None;
+                true
+            }
             Err(e) => {
                 self.stats.send_errors += 1;
-                if matches!(e.kind(), BusErrorKind::BusOff | BusErrorKind::InterfaceDown)
-                    && self.mode == Mode::Running
-                {
-                    // The arm will not hear us; its heartbeat timeout makes it hold. Nothing to retry here.
-                    self.mode = Mode::Holding;
+                if matches!(e.kind(), BusErrorKind::BusOff | BusErrorKind::InterfaceDown) {
+                    self.bus_down = Some(e.kind());
+                    if self.mode == Mode::Running {
+                        // The arm will not hear us; its heartbeat timeout makes it hold.
+                        self.mode = Mode::Holding;
+                    }
                 }
+                false
             }
         }
     }
@@ -711,17 +891,19 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             .copied()
             .filter(|_| r.verdict.is_some() || r.late);
         let n = self.cfg.arm.joints.len();
+        let bus_down = self.bus_down.is_some();
         let Some(out) = self.trace.as_mut() else {
             return;
         };
         let mut line = || -> std::io::Result<()> {
             write!(
                 out,
-                "{{\"tick\":{},\"t_us\":{},\"mode\":\"{}\",\"late\":{}",
+                "{{\"tick\":{},\"t_us\":{},\"mode\":\"{}\",\"late\":{},\"bus_down\":{}",
                 self.stats.ticks,
                 t_us,
                 r.mode.as_str(),
-                r.late
+                r.late,
+                bus_down
             )?;
             if let Some(i) = info {
                 write!(

@@ -24,9 +24,9 @@ use crate::engine::Engine;
 use crate::frames::{FrameRing, FrameSource};
 use dynamind_firmware_config::DeviceConfig;
 use dynamind_sim::camera::Camera;
+use dynamind_sim::env::DemoEpisode;
 use dynamind_sim::firmware::Firmware;
-use dynamind_sim::rng::{Rng, derive_seed};
-use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
+use dynamind_sim::tasks::{Task, TaskFamily};
 use dynamind_sim::world::World;
 use std::cell::RefCell;
 use std::io::Write;
@@ -153,13 +153,9 @@ pub fn episodes(opts: &DemoOptions) -> Vec<(TaskFamily, Task, u64, usize)> {
     };
     let mut out = Vec::new();
     for f in families {
-        let fi = TaskFamily::ALL.iter().position(|x| *x == f).unwrap_or(0) as u64;
         for e in 0..opts.episodes_per_task {
-            let s = derive_seed(opts.seed, fi * 1000 + e as u64);
-            let mut rng = Rng::new(s);
-            let task = Task::sample(f, &mut rng);
-            let phrasing = rng.below(HELD_OUT_FROM);
-            out.push((f, task, s, phrasing));
+            let ep = DemoEpisode::new(opts.seed, f, e);
+            out.push((f, ep.task, ep.world_seed, ep.phrasing));
         }
     }
     out

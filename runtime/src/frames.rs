@@ -187,6 +187,11 @@ impl FrameReader<'_> {
         })
     }
 
+    /// Whether a frame was published since the last [`FrameReader::latest`] (no lock, no wait).
+    pub fn has_new(&self) -> bool {
+        self.filled.ready()
+    }
+
     /// Frames skipped because a newer one had arrived.
     pub fn stale(&self) -> u64 {
         self.stale
@@ -210,6 +215,55 @@ impl FrameReader<'_> {
 pub trait FrameSource {
     /// Writes the next image into `out` (`3·H·W` bytes); `Ok(false)` at the end of a finite source.
     fn capture(&mut self, out: &mut [u8]) -> anyhow::Result<bool>;
+    /// True if `capture` waits for the next frame itself (a camera, a stream), so the capture
+    /// thread must not add its own pause; false for sources that are read as fast as asked.
+    fn paced(&self) -> bool {
+        false
+    }
+}
+
+/// The sim firmware's camera over its Unix socket (`dynamind-sim firmware --camera-socket`):
+/// each frame is the world right after a step, so the loop sees what it drives.
+pub struct SimCameraStream {
+    client: dynamind_sim::camera_stream::CameraClient,
+    frames: u64,
+}
+
+impl SimCameraStream {
+    /// Connects to `path`, waiting up to `timeout` for the firmware, and checks the frame size.
+    pub fn connect(
+        path: &Path,
+        height: usize,
+        width: usize,
+        timeout: std::time::Duration,
+    ) -> anyhow::Result<Self> {
+        Ok(Self {
+            client: dynamind_sim::camera_stream::CameraClient::connect(
+                path, height, width, timeout,
+            )?,
+            frames: 0,
+        })
+    }
+
+    /// Frames read so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+}
+
+impl FrameSource for SimCameraStream {
+    fn capture(&mut self, out: &mut [u8]) -> anyhow::Result<bool> {
+        match self.client.read_frame(out)? {
+            Some(_) => {
+                self.frames += 1;
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+    fn paced(&self) -> bool {
+        true
+    }
 }
 
 /// A directory of PNG frames, read in file-name order (the first frame repeats if `looped`).

@@ -17,6 +17,8 @@
 //! * [`demo`]: `dynamind demo`, the bundled model driving the sim arm's firmware over the virtual
 //!   bus, laid out episode for episode like `dynamind-train eval`.
 //! * [`mod@bench`]: `dynamind bench`, latency and allocation measurements of the engine.
+//! * [`heartbeat`]: the controller heartbeat on its own thread for `dynamind run`, beating only
+//!   while the control loop makes progress.
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 
@@ -28,6 +30,7 @@ pub mod control;
 pub mod demo;
 pub mod engine;
 pub mod frames;
+pub mod heartbeat;
 #[cfg(feature = "ort-peer")]
 pub mod peer;
 pub mod safety;

@@ -383,6 +383,102 @@ fn shutdown_holds_then_disables() {
     assert_eq!(lp.mode(), Mode::ShutDown);
 }
 
+#[test]
+fn an_estop_arriving_during_the_engine_step_stops_that_ticks_commands() {
+    // Regression (vcan_session): the tick decided its mode before the engine ran and sent an
+    // enabled command and a Running heartbeat after an e-stop that came in meanwhile.
+    rig!(cfg, bus, rig, ring, w, r);
+    let mut policy = Scripted::new(vec![vec![0.5, 0.0, 0.0, 0.0]], rig.clock.clone());
+    let mut operator = Arm::new(&bus);
+    let c2 = cfg.clone();
+    policy.on_call = Some(Box::new(move |n| {
+        if n == 1 {
+            operator.estop(&c2, EStopCommand::Stop);
+        }
+    }));
+    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), policy);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (_, first) = rig.tick(&mut lp, &mut w, &mut r);
+    let held = positions(&cfg, &first);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (rep, sent) = rig.tick(&mut lp, &mut w, &mut r);
+    assert_eq!(rep.mode, Mode::EStopped);
+    let cmds = joint_commands(&cfg, &sent);
+    assert!(cmds.iter().all(|c| !c.2), "disable frames only: {cmds:?}");
+    assert!(approx(&positions(&cfg, &sent), &held), "no move: {cmds:?}");
+    assert_eq!(heartbeat_states(&sent), vec![NodeState::EStopped]);
+    assert_eq!(faults(&sent), vec![FaultCode::EStopLatched]);
+    assert_eq!(lp.stats().estops_before_send, 1);
+}
+
+#[test]
+fn shutdown_while_estopped_only_disables_and_still_reports_estopped() {
+    rig!(cfg, bus, rig, ring, w, r);
+    let policy = Scripted::new(vec![vec![0.05, 0.0, 0.0, 0.0]], rig.clock.clone());
+    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), policy);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    rig.tick(&mut lp, &mut w, &mut r);
+    rig.arm.estop(&cfg, EStopCommand::Stop);
+    rig.tick(&mut lp, &mut w, &mut r);
+    let mut c = rig.clock.clone();
+    lp.shutdown(&mut c);
+    let sent = rig.arm.sent(&cfg);
+    let cmds = joint_commands(&cfg, &sent);
+    assert_eq!(cmds.len(), 3, "only the disable, no enabled hold: {sent:?}");
+    assert!(cmds.iter().all(|c| !c.2));
+    // The latch is still in force when the runtime exits: its last heartbeat says so.
+    assert_eq!(heartbeat_states(&sent), vec![NodeState::EStopped]);
+}
+
+#[test]
+fn a_downed_bus_holds_without_the_policy_then_reports_when_back() {
+    use dynamind_runtime::can::BusErrorKind;
+    rig!(cfg, bus, rig, ring, w, r);
+    // The policy would walk joint 0 toward 1 rad, one max step per tick.
+    let policy = Scripted::new(vec![vec![1.0, 0.0, 0.0, 0.0]], rig.clock.clone());
+    let calls = policy.calls.clone();
+    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), policy);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (_, first) = rig.tick(&mut lp, &mut w, &mut r);
+    let last_heard = positions(&cfg, &first);
+    lp.bus_mut()
+        .inject_send_fault(Some(BusErrorKind::InterfaceDown));
+    for _ in 0..4 {
+        rig.arm.feedback(&cfg, &[0.0; 3]);
+        rig.tick(&mut lp, &mut w, &mut r);
+    }
+    let during = calls.get();
+    assert_eq!(
+        lp.stats().bus_down_ticks,
+        3,
+        "the first failed tick finds out, then 3 held"
+    );
+    lp.bus_mut().inject_send_fault(None);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (rep, sent) = rig.tick(&mut lp, &mut w, &mut r);
+    // Back: the hold target is the last command the arm heard, and the outage is reported.
+    assert_eq!(rep.mode, Mode::Holding);
+    assert!(approx(&positions(&cfg, &sent), &last_heard), "{sent:?}");
+    let report: Vec<_> = sent
+        .iter()
+        .filter_map(|m| match m {
+            Message::Fault(f) if f.code == FaultCode::InterfaceDown => Some(f.detail),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(report, vec![4], "one report, detail = ticks held");
+    // The policy ran only on the tick that found the bus down, and runs again now.
+    assert_eq!(during, 2);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (rep, sent) = rig.tick(&mut lp, &mut w, &mut r);
+    assert_eq!(rep.mode, Mode::Running);
+    let next = positions(&cfg, &sent);
+    assert!(
+        (next[0] - last_heard[0] - cfg.arm.joints[0].max_step_rad).abs() < 1e-4,
+        "one max step from what the arm last heard: {next:?} vs {last_heard:?}"
+    );
+}
+
 /// Records the deadlines the loop hands to the bus (SocketCAN bounds its ENOBUFS retry by them).
 struct DeadlineBus<B> {
     inner: B,

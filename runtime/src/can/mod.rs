@@ -10,6 +10,7 @@
 //! a [`Bus`].
 
 pub mod recorder;
+pub mod shared;
 #[cfg(dynamind_socketcan)]
 pub mod socketcan;
 pub mod virtual_bus;
