@@ -102,13 +102,18 @@ fn steady_state_ticks_make_no_allocations_of_their_own() {
     // The probe must be live: tract does allocate its outputs, so a zero here means the split is broken.
     assert!(tract > 0, "tract allocations were not attributed to tract");
 
-    // The whole control tick: bus in, frame ring, engine, safety filter, frames out, heartbeat.
+    // The whole control tick: bus in, frame ring, engine, safety filter, last look, frames out.
     let cfg = dynamind_sim::default_config();
     let bus = VirtualBus::new();
     let mut arm = bus.endpoint();
     let mut ring = FrameRing::new(engine.image_len());
     let (mut writer, mut reader) = ring.split();
-    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), engine);
+    // As `dynamind run` builds it: a shared bus (the heartbeat thread holds the other handle) and
+    // the loop publishing its state and progress for that thread.
+    let status = std::sync::Arc::new(dynamind_runtime::heartbeat::LoopStatus::new());
+    let shared = dynamind_runtime::can::shared::SharedBus::new(bus.endpoint());
+    let _heartbeat_handle = shared.handle();
+    let mut lp = ControlLoop::new(&cfg, shared, engine).with_heartbeat_thread(status.clone());
     let mut clock = SimClock::new();
     let period = u64::from(cfg.control.period_us());
     let feedback = |arm: &mut dynamind_runtime::can::virtual_bus::Endpoint| {
@@ -165,6 +170,10 @@ fn steady_state_ticks_make_no_allocations_of_their_own() {
         "commands were sent: {:?}",
         lp.stats()
     );
+    assert!(
+        status.progress() >= 2 * ticks,
+        "the loop published its progress"
+    );
 }
 
 #[test]
@@ -198,4 +207,52 @@ fn committed_demo_bundles_make_no_allocations_of_their_own_per_tick() {
             "{name}: the engine allocated {own} times in {ticks} ticks"
         );
     }
+}
+
+/// Simulated time for the heartbeat thread's body: stops it after `beats` sleeps.
+struct Beats {
+    t_us: u64,
+    n: u32,
+    beats: u32,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl dynamind_runtime::control::Clock for Beats {
+    fn now_us(&mut self) -> u64 {
+        self.t_us
+    }
+    fn sleep_until_us(&mut self, t_us: u64) {
+        self.t_us = self.t_us.max(t_us);
+        self.n += 1;
+        if self.n > self.beats {
+            self.stop.store(true, Ordering::Relaxed);
+        }
+    }
+}
+
+#[test]
+fn the_heartbeat_thread_makes_no_allocations_per_beat() {
+    let cfg = dynamind_sim::default_config();
+    let bus = VirtualBus::new();
+    let mut peer = bus.endpoint();
+    let mut ours = bus.endpoint();
+    let status = dynamind_runtime::heartbeat::LoopStatus::new();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut clock = Beats {
+        t_us: 0,
+        n: 0,
+        beats: 100,
+        stop: stop.clone(),
+    };
+    // 100 beats at 50 ms with the loop never moving: beats, one stall report, then silence.
+    let ((), own, _) =
+        count(|| dynamind_runtime::heartbeat::run(&cfg, &status, &mut ours, &mut clock, &stop));
+    let mut frames = 0;
+    while peer.recv().unwrap().is_some() {
+        frames += 1;
+    }
+    println!("heartbeat thread, 100 beat times: own allocations {own}, frames {frames}");
+    assert_eq!(own, 0, "the heartbeat thread allocated {own} times");
+    assert_eq!(status.stalls(), 1);
+    assert!(frames > 1, "it beat before the stall");
 }
