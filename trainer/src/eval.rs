@@ -215,4 +215,35 @@ mod tests {
                 .contains("joints")
         );
     }
+
+    #[test]
+    fn the_expert_solves_the_eval_worlds_through_to_command() {
+        // Sanity of the evaluation itself: on exactly the worlds `evaluate` lays out (same seeds,
+        // same step budget) the scripted expert, its actions passed through `to_command` as a
+        // policy's are, succeeds — so a policy's failures are the policy's, not the harness's.
+        let cfg = dynamind_sim::default_config();
+        let camera = Camera::new(64, 64);
+        for fam in [
+            TaskFamily::Reach,
+            TaskFamily::PickPlaceBin,
+            TaskFamily::PickPlaceZone,
+            TaskFamily::Push,
+            TaskFamily::Composite,
+        ] {
+            let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
+            let mut ok = 0;
+            for i in 0..20 {
+                let s = derive_seed(1000, 1000 * fi + i);
+                let task = Task::sample(fam, &mut SimRng::new(s));
+                let mut env = Env::new(&cfg, &task, s, camera);
+                let mut x = dynamind_sim::expert::Expert::new(&task, s);
+                while !env.done() {
+                    let a = x.act(env.world());
+                    env.step(&to_command(&a)).unwrap();
+                }
+                ok += usize::from(env.success());
+            }
+            assert!(ok >= 19, "{fam}: expert {ok}/20");
+        }
+    }
 }

@@ -88,6 +88,21 @@ pub struct FitArgs {
     /// Steps over which the hybrid ground-truth-goal probability decays to its end value.
     #[arg(long)]
     hybrid_decay_steps: Option<usize>,
+    /// Probability a trained tick sees no action history.
+    #[arg(long)]
+    action_dropout: Option<f32>,
+    /// Gaussian noise (rad) on the action history's joint targets.
+    #[arg(long)]
+    action_noise_rad: Option<f32>,
+    /// Weight of the semantic-consistency loss (eq. 4).
+    #[arg(long)]
+    consistency_weight: Option<f32>,
+    /// Weight of the visual-saliency loss (eq. 5, the paper's λ).
+    #[arg(long)]
+    saliency_weight: Option<f32>,
+    /// Trained ticks per segment (0 = every tick).
+    #[arg(long)]
+    actor_ticks: Option<usize>,
     /// Use at most this many episodes of the data set.
     #[arg(long)]
     max_episodes: Option<usize>,
@@ -151,6 +166,21 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     if a.config.is_none() {
         cfg.hybrid.decay_steps = a.steps / 2;
         cfg.warmup_steps = 50.min(a.steps / 10);
+    }
+    if let Some(p) = a.action_dropout {
+        cfg.action_dropout = p;
+    }
+    if let Some(x) = a.action_noise_rad {
+        cfg.action_noise_rad = x;
+    }
+    if let Some(x) = a.consistency_weight {
+        cfg.loss_weights.consistency = x;
+    }
+    if let Some(x) = a.saliency_weight {
+        cfg.loss_weights.saliency = x;
+    }
+    if let Some(n) = a.actor_ticks {
+        cfg.actor_ticks = n;
     }
     if let Some(n) = a.hybrid_decay_steps {
         cfg.hybrid.decay_steps = n;

@@ -1,0 +1,80 @@
+//! Diagnose closed-loop behaviour: roll a trained run out on a few eval worlds of one family and
+//! print, per tick, the policy's joint targets and gripper, the measured joints, and the
+//! end-effector distance to the target block.
+//!
+//! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
+
+use burn::tensor::Device;
+use dynamind_sim::camera::Camera;
+use dynamind_sim::env::Env;
+use dynamind_sim::rng::{Rng as SimRng, derive_seed};
+use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
+use dynamind_trainer::data::embed_instruction;
+use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::infer::{Stepper, to_command};
+use std::path::PathBuf;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let run = PathBuf::from(&args[0]);
+    let fam: TaskFamily = args[1].parse()?;
+    let n: usize = args.get(2).map_or(Ok(2), |s| s.parse())?;
+    let every: usize = args.get(3).map_or(Ok(5), |s| s.parse())?;
+    let spec = read_spec(&run.join("spec.json"))?;
+    let dev = Device::flex();
+    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let cfg = dynamind_sim::default_config();
+    let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
+    let px = 3 * 64 * 64;
+    for i in 0..n as u64 {
+        let s = derive_seed(1000, 1000 * fi + i);
+        let mut rng = SimRng::new(s);
+        let task = Task::sample(fam, &mut rng);
+        let p = rng.below(HELD_OUT_FROM);
+        let q = embed_instruction(&task.instruction(p), usize::from(spec.embed_dim));
+        let mut env = Env::new(&cfg, &task, s, Camera::new(64, 64));
+        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &dev, 0);
+        let mut img = vec![0u8; px];
+        let mut e0: Vec<f32> = Vec::new();
+        println!("== episode {i}: {}", task.instruction(p));
+        while !env.done() {
+            env.observe(&mut img);
+            let rec = st.step(&img).remove(0);
+            if e0.is_empty() {
+                e0 = rec.embedding.clone();
+            }
+            let dot: f32 = e0.iter().zip(&rec.embedding).map(|(x, y)| x * y).sum();
+            let nrm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let cos0 = dot / (nrm(&e0) * nrm(&rec.embedding));
+            let w = env.world();
+            let bi = w.target_block(w.subtasks_done()).unwrap_or(0);
+            let b = w.blocks()[bi].pos;
+            let ee = w.end_effector();
+            let dist = ((ee[0] - b[0]).powi(2) + (ee[1] - b[1]).powi(2)).sqrt();
+            if env.steps().is_multiple_of(every) {
+                println!(
+                    "t {:3} act [{}] grip {:+.2} q [{}] ee-block {:.3} m carried {:?} w {:.2} cos(e_t,e_0) {:.3}",
+                    env.steps(),
+                    rec.action[..3]
+                        .iter()
+                        .map(|v| format!("{v:+.3}"))
+                        .collect::<Vec<_>>()
+                        .join(" "),
+                    rec.action[3],
+                    w.joint_positions()
+                        .iter()
+                        .map(|v| format!("{v:+.3}"))
+                        .collect::<Vec<_>>()
+                        .join(" "),
+                    dist,
+                    w.carried(),
+                    rec.score,
+                    cos0,
+                );
+            }
+            env.step(&to_command(&rec.action))?;
+        }
+        println!("success {} after {} ticks", env.success(), env.steps());
+    }
+    Ok(())
+}
