@@ -1,8 +1,9 @@
 #!/bin/sh
 # Guest script for the camera (run.sh --modules vivid --guest ci/vcan/guest-vivid.sh): the V4L2
 # tests in /tests against the kernel's vivid camera, with their measurements printed
-# (--nocapture); then, when the harness brought `dynamind` (--bin) and a bundle (--data DIR with
-# demo-int8/), `dynamind run --camera` feeds the real control loop from vivid on vcan0.
+# (--nocapture); then, when the harness brought `dynamind` (--bin), a bundle and an arm config
+# (--data runtime/bundles --data firmware-config/examples), `dynamind run --camera` feeds the real
+# control loop from vivid on vcan0, with `dynamind-sim firmware` (--bin) as the arm.
 rc=0
 n=0
 cap=
@@ -20,19 +21,27 @@ done
 [ $n -gt 0 ] || { echo "guest-vivid: no test binaries in /tests"; exit 1; }
 
 bundle=$(ls -d /data/*/demo-int8 /data/demo-int8 2>/dev/null | head -1)
-if command -v dynamind >/dev/null && [ -n "$bundle" ]; then
+arm=$(ls /data/*/arm.toml /data/arm.toml 2>/dev/null | head -1)
+if command -v dynamind >/dev/null && [ -n "$bundle" ] && [ -n "$arm" ]; then
   # The example arm config, bundle from /data, 5 Hz (vivid and the engine under emulation are slow).
   sed -e "s|^bundle = .*|bundle = \"$bundle\"|" -e 's|^rate_hz = .*|rate_hz = 5|' \
       -e 's|^deadline_budget_us = .*|deadline_budget_us = 190000|' \
       -e 's|^feedback_timeout_ms = .*|feedback_timeout_ms = 1000|' \
-      -e 's|^max_step_rad = .*|max_step_rad = 0.05|' \
-      /data/arm.toml > /tmp/arm.toml
+      "$arm" > /tmp/arm.toml
+  # The sim arm's firmware answers on vcan0, so the loop runs the policy (it holds without feedback).
+  fw=
+  if command -v dynamind-sim >/dev/null; then
+    dynamind-sim firmware --iface vcan0 --config /tmp/arm.toml --duration-s 120 > /out/firmware.log 2>&1 &
+    fw=$!
+    sleep 1
+  fi
   echo "=== dynamind run --camera $cap"
   t0=$(cut -d' ' -f1 /proc/uptime)
   dynamind run --config /tmp/arm.toml --camera "$cap" --pace camera --ticks 25 \
     --trace /out/camera-run.jsonl > /out/camera-run.log 2>&1
   r=$?
   t1=$(cut -d' ' -f1 /proc/uptime)
+  [ -n "$fw" ] && kill "$fw" 2>/dev/null
   cat /out/camera-run.log
   echo "guest-vivid: dynamind run rc=$r in $(awk -v a="$t0" -v b="$t1" 'BEGIN{printf "%.1f", b-a}') s"
   used=$(sed -n 's/.*frames used \([0-9]*\).*/\1/p' /out/camera-run.log)

@@ -3,6 +3,7 @@
 use anyhow::{Context as _, bail};
 use clap::{Parser, Subcommand};
 use dynamind_firmware_config::DeviceConfig;
+use dynamind_runtime::camera::{CameraOptions, V4l2Source};
 use dynamind_runtime::can::recorder::{self, Recorder};
 use dynamind_runtime::can::shared::SharedBus;
 use dynamind_runtime::can::virtual_bus::VirtualBus;
@@ -70,6 +71,10 @@ enum Command {
         /// (waits up to 60 s for it); the run ends when its stream ends (the episode is over).
         #[arg(long)]
         sim_camera: Option<PathBuf>,
+        /// V4L2 camera device, e.g. /dev/video0: YUYV at the offered size closest to the model's,
+        /// asked for `control.rate_hz`, resampled to the model's H×W.
+        #[arg(long, conflicts_with_all = ["frames", "sim_camera"])]
+        camera: Option<PathBuf>,
         /// Follow this instruction instead of the config's `model.instruction`.
         #[arg(long)]
         instruction: Option<String>,
@@ -145,17 +150,19 @@ pub fn run() -> anyhow::Result<ExitCode> {
             config,
             frames,
             sim_camera,
+            camera,
             instruction,
             pace,
             ticks,
             candump,
             trace,
         } => {
-            // (clap refuses both at once.)
-            let source = match (frames, sim_camera) {
-                (Some(dir), _) => Some(CameraChoice::PngDir(dir)),
-                (None, Some(sock)) => Some(CameraChoice::SimStream(sock)),
-                (None, None) => None,
+            // (clap refuses more than one at once.)
+            let source = match (frames, sim_camera, camera) {
+                (Some(dir), _, _) => Some(CameraChoice::PngDir(dir)),
+                (None, Some(sock), _) => Some(CameraChoice::SimStream(sock)),
+                (None, None, Some(dev)) => Some(CameraChoice::V4l2(dev)),
+                (None, None, None) => None,
             };
             let pacing = if pace == "camera" {
                 Pacing::Camera
@@ -435,6 +442,8 @@ enum CameraChoice {
     PngDir(PathBuf),
     /// `--sim-camera SOCKET`.
     SimStream(PathBuf),
+    /// `--camera /dev/videoN`.
+    V4l2(PathBuf),
 }
 
 fn run_cmd(
@@ -448,7 +457,9 @@ fn run_cmd(
 ) -> anyhow::Result<ExitCode> {
     let (cfg, bundle) = load_config(config)?;
     let Some(camera) = camera else {
-        bail!("no camera: pass --frames DIR (a directory of PNG frames) or --sim-camera SOCKET");
+        bail!(
+            "no camera: pass --camera /dev/videoN (V4L2), --frames DIR (a directory of PNG frames) or --sim-camera SOCKET"
+        );
     };
     let mut engine = engine_for(&cfg, &bundle)?;
     // Warm up: the first run of each graph is several times slower (lazy initialisation, cold
@@ -480,6 +491,30 @@ fn run_cmd(
             SimCameraStream::connect(sock, h, w, std::time::Duration::from_secs(60))
                 .context("--sim-camera")?,
         ),
+        CameraChoice::V4l2(dev) => {
+            let opts = CameraOptions {
+                frame_rate_hz: Some(cfg.control.rate_hz),
+                ..CameraOptions::default()
+            };
+            let mut cam = V4l2Source::open_with(dev, h, w, &opts)?;
+            // A camera that opens but never delivers fails here, not inside the loop.
+            let mut probe = vec![0u8; engine.image_len()];
+            cam.capture_frame(&mut probe)
+                .context("reading the first frame")?;
+            let n = cam.negotiated();
+            println!(
+                "camera {}: {} {:?}, {} {}x{} at {}, resampled to {w}x{h}",
+                dev.display(),
+                n.driver,
+                n.card,
+                n.fourcc,
+                n.width_px,
+                n.height_px,
+                n.frame_rate_hz
+                    .map_or("the driver's rate".into(), |hz| format!("{hz:.1} Hz"))
+            );
+            Box::new(cam)
+        }
     };
     let bus = open_socketcan(&cfg)?;
     let stop = Arc::new(AtomicBool::new(false));
@@ -514,6 +549,11 @@ fn run_cmd(
                         ended.store(true, Ordering::Relaxed);
                         stop_ref.store(true, Ordering::Relaxed);
                         return;
+                    }
+                    Ok(false) if paced => {
+                        // Every buffer waits for the loop, so nothing was captured: a paced
+                        // source would spin here. The camera keeps filling its own queue.
+                        std::thread::sleep(period / 10);
                     }
                     Ok(_) => {}
                     Err(e) => {

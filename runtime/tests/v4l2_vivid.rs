@@ -317,3 +317,67 @@ fn unsupported_format_and_non_capture_nodes_are_refused_by_name() {
         .expect("missing device refused");
     assert!(e.to_string().contains("/dev/video99"), "{e}");
 }
+
+/// The `dynamind` binary as a command, through `DYNAMIND_TEST_RUNNER` under qemu-user
+/// (`ci/aarch64-tests.sh`); `None` where the build tree is absent (the QEMU guest).
+fn dynamind() -> Option<std::process::Command> {
+    let exe = Path::new(env!("CARGO_BIN_EXE_dynamind"));
+    if !exe.exists() {
+        eprintln!(
+            "SKIP: {} not here (a guest without the build tree)",
+            exe.display()
+        );
+        return None;
+    }
+    Some(match std::env::var_os("DYNAMIND_TEST_RUNNER") {
+        Some(runner) if !runner.is_empty() => {
+            let mut c = std::process::Command::new(runner);
+            c.arg(exe);
+            c
+        }
+        _ => std::process::Command::new(exe),
+    })
+}
+
+#[test]
+fn dynamind_run_with_a_missing_camera_fails_naming_it() {
+    // Needs no camera: the device is opened before the CAN bus.
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware-config/examples/arm.toml");
+    let Some(mut cmd) = dynamind() else { return };
+    let out = cmd
+        .args([
+            "run",
+            "--camera",
+            "/dev/video-missing",
+            "--ticks",
+            "1",
+            "--config",
+        ])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "exit status {:?}: {err}", out.status);
+    assert!(
+        err.contains("camera /dev/video-missing: cannot open"),
+        "names the device: {err}"
+    );
+    let Some(mut cmd) = dynamind() else { return };
+    let out = cmd
+        .args([
+            "run",
+            "--camera",
+            "/dev/video0",
+            "--frames",
+            "/tmp",
+            "--config",
+        ])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("cannot be used with"),
+        "--camera with --frames is refused: {err}"
+    );
+}

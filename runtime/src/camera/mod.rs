@@ -597,6 +597,10 @@ impl FrameSource for V4l2Source {
         self.capture_frame(out)?;
         Ok(true)
     }
+    fn paced(&self) -> bool {
+        // `capture` waits for the camera's next frame: the camera sets the pace.
+        true
+    }
 }
 
 impl Drop for V4l2Source {
@@ -789,6 +793,12 @@ mod tests {
         assert!(colour_of(&p).unwrap_err().contains("BT.2020"));
         p.ycbcr_enc = 6;
         assert!(colour_of(&p).unwrap_err().contains("encoding 6"));
+    }
+
+    #[test]
+    fn the_source_can_move_to_the_capture_thread() {
+        fn send<T: Send>() {}
+        send::<V4l2Source>();
     }
 
     #[test]
