@@ -820,8 +820,10 @@ mod tests {
         let e = V4l2Source::open(f.path(), 64, 64).err().unwrap();
         let msg = e.to_string();
         assert!(matches!(e, CameraError::NotCapture { .. }), "{msg}");
+        // ENOTTY natively ("not a V4L2 device"); qemu-user answers ENOSYS for ioctls it does not
+        // know (ci/aarch64-tests.sh), which is refused the same way.
         assert!(
-            msg.contains(&f.path().display().to_string()) && msg.contains("not a V4L2 device"),
+            msg.contains(&f.path().display().to_string()) && msg.contains("VIDIOC_QUERYCAP"),
             "{msg}"
         );
     }
