@@ -19,6 +19,9 @@
 //! * [`mod@bench`]: `dynamind bench`, latency and allocation measurements of the engine.
 //! * [`heartbeat`]: the controller heartbeat on its own thread for `dynamind run`, beating only
 //!   while the control loop makes progress.
+//! * [`camera`]: a V4L2 camera as a [`frames::FrameSource`] (`dynamind run --camera`): YUYV
+//!   negotiated near the model's size, mmap streaming, box-filtered into the model's RGB, driver
+//!   timestamps. Its `unsafe` (the V4L2 ioctls and mmap) is confined to `camera/sys.rs`.
 #![deny(unsafe_code)]
 #![warn(missing_docs)]
 
