@@ -471,7 +471,11 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
     }
 
     /// Camera pacing: each new frame starts a tick; without one for a control period, the loop
-    /// ticks anyway (and holds), so feedback timeouts and e-stops are still acted on.
+    /// ticks anyway (and holds), so feedback timeouts and e-stops are still acted on. A tick that
+    /// did not use the waiting frame (waiting for feedback, holding, e-stopped) leaves it for the
+    /// policy and makes the next tick wait the full period: an unused frame never makes the loop
+    /// spin (a flood of disable frames while e-stopped), and the first frame is still the one
+    /// the policy sees first when feedback arrives (what keeps lockstep episodes reproducible).
     fn run_on_frames(
         &mut self,
         clock: &mut impl Clock,
@@ -483,6 +487,7 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         // Poll for the frame in small sleeps: no lock, no allocation; 1 ms is far below a tick.
         const POLL_US: u64 = 1000;
         let mut k: u64 = 0;
+        let mut used_last = true;
         loop {
             if stop.load(Ordering::Relaxed) {
                 self.shutdown(clock);
@@ -492,15 +497,18 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                 return;
             }
             let waited_from = clock.now_us();
-            while !frames.has_new()
-                && !stop.load(Ordering::Relaxed)
-                && clock.now_us() < waited_from + period
-            {
-                let t = clock.now_us() + POLL_US;
-                clock.sleep_until_us(t);
+            loop {
+                let frame_ready = used_last && frames.has_new();
+                let now = clock.now_us();
+                if frame_ready || stop.load(Ordering::Relaxed) || now >= waited_from + period {
+                    break;
+                }
+                clock.sleep_until_us(now + POLL_US);
             }
             let scheduled = clock.now_us();
+            let taken = frames.taken();
             self.tick(scheduled, clock, frames);
+            used_last = frames.taken() > taken;
             k += 1;
         }
     }

@@ -479,6 +479,39 @@ fn a_downed_bus_holds_without_the_policy_then_reports_when_back() {
     );
 }
 
+#[test]
+fn camera_pacing_does_not_spin_on_a_frame_the_tick_left_unused() {
+    use dynamind_runtime::control::Pacing;
+    rig!(cfg, bus, rig, ring, w, r);
+    let policy = Scripted::new(vec![vec![0.0; 4]], rig.clock.clone());
+    let calls = policy.calls.clone();
+    let mut lp = ControlLoop::new(&cfg, bus.endpoint(), policy);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    rig.arm.estop(&cfg, EStopCommand::Stop);
+    w.write::<()>(0, |b| {
+        b.fill(1);
+        Ok(())
+    })
+    .unwrap();
+    let mut c = rig.clock.clone();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    lp.run_paced(Pacing::Camera, &mut c, &mut r, &stop, Some(4));
+    // The new frame starts the first tick at once; e-stopped, it is not used, so the next ticks
+    // come one control period apart, not as fast as the loop can spin.
+    assert_eq!(calls.get(), 0, "the policy never ran while e-stopped");
+    assert_eq!(lp.stats().ticks, 4);
+    let p = u64::from(cfg.control.period_us());
+    assert!(
+        rig.clock.get() >= 3 * p,
+        "4 ticks in {} µs",
+        rig.clock.get()
+    );
+    assert_eq!(
+        heartbeat_states(&rig.arm.sent(&cfg)),
+        vec![NodeState::EStopped; 4]
+    );
+}
+
 /// Records the deadlines the loop hands to the bus (SocketCAN bounds its ENOBUFS retry by them).
 struct DeadlineBus<B> {
     inner: B,
