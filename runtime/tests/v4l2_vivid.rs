@@ -237,6 +237,28 @@ fn a_requested_frame_rate_sets_the_drivers_frame_period() {
 }
 
 #[test]
+fn every_packed_422_byte_order_gives_the_same_bars() {
+    let Some(dev) = vivid_capture() else { return };
+    for fourcc in dynamind_runtime::camera::SUPPORTED_FORMATS {
+        let opts = CameraOptions {
+            fourcc: Some(*fourcc),
+            ..CameraOptions::default()
+        };
+        let mut cam = V4l2Source::open_with(&dev, H, W, &opts).unwrap_or_else(|e| panic!("{e}"));
+        let name = String::from_utf8_lossy(fourcc).into_owned();
+        assert_eq!(cam.negotiated().fourcc, name);
+        let mut frame = vec![0u8; 3 * H * W];
+        for _ in 0..2 {
+            cam.capture_frame(&mut frame)
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+        for y in (H - 8)..H {
+            bars_at_row(&frame, y).unwrap_or_else(|found| panic!("{name}, row {y}: {found}"));
+        }
+    }
+}
+
+#[test]
 fn capture_allocates_nothing_per_frame() {
     let Some(dev) = vivid_capture() else { return };
     let mut cam = V4l2Source::open(&dev, H, W).unwrap_or_else(|e| panic!("{e}"));
@@ -288,7 +310,7 @@ fn frames_reach_the_ring_through_a_capture_thread() {
 fn unsupported_format_and_non_capture_nodes_are_refused_by_name() {
     let Some(dev) = vivid_capture() else { return };
     let opts = CameraOptions {
-        fourcc: *b"MJPG",
+        fourcc: Some(*b"MJPG"),
         ..CameraOptions::default()
     };
     let e = V4l2Source::open_with(&dev, H, W, &opts)

@@ -1,6 +1,6 @@
-//! Packed YUYV (4:2:2) at the camera's size → channel-first u8 RGB at the model's size, in one
-//! pass with a box filter. Everything that depends only on the two sizes (the source span of each
-//! output row and column, the accumulators) is computed once in [`YuyvToRgb::new`]; a frame costs
+//! Packed 4:2:2 Y'CbCr (YUYV and its byte orders) at the camera's size → channel-first u8 RGB at
+//! the model's size, in one pass with a box filter. Everything that depends only on the two sizes (the source span of each
+//! output row and column, the accumulators) is computed once in [`Yuv422ToRgb::new`]; a frame costs
 //! additions and one colour conversion per output pixel, and allocates nothing.
 
 /// Which Y'CbCr → R'G'B' matrix the camera used (`v4l2_pix_format.ycbcr_enc`).
@@ -21,6 +21,31 @@ pub enum Range {
     Full,
 }
 
+/// The byte order of a packed 4:2:2 pixel pair (two pixels, one Cb and one Cr, in 4 bytes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Packing {
+    /// `YUYV`: Y0 Cb Y1 Cr.
+    Yuyv,
+    /// `UYVY`: Cb Y0 Cr Y1.
+    Uyvy,
+    /// `YVYU`: Y0 Cr Y1 Cb.
+    Yvyu,
+    /// `VYUY`: Cr Y0 Cb Y1.
+    Vyuy,
+}
+
+impl Packing {
+    /// Byte offsets in a pair: (Y of the even pixel, Y of the odd pixel, Cb, Cr).
+    const fn offsets(self) -> ([usize; 2], usize, usize) {
+        match self {
+            Packing::Yuyv => ([0, 2], 1, 3),
+            Packing::Uyvy => ([1, 3], 0, 2),
+            Packing::Yvyu => ([0, 2], 3, 1),
+            Packing::Vyuy => ([1, 3], 2, 0),
+        }
+    }
+}
+
 /// Fixed-point scale of the colour coefficients (2^14: exact to well under one code value).
 const SHIFT: u32 = 14;
 
@@ -37,7 +62,7 @@ pub fn spans(src: usize, dst: usize) -> Vec<(u32, u32)> {
 }
 
 /// The preallocated converter for one (camera size, model size, colour encoding).
-pub struct YuyvToRgb {
+pub struct Yuv422ToRgb {
     src_w: usize,
     src_h: usize,
     stride_bytes: usize,
@@ -47,6 +72,9 @@ pub struct YuyvToRgb {
     rows: Vec<(u32, u32)>,
     /// Per output column of the current output row: sums of Y', Cb, Cr.
     acc: Vec<u32>,
+    y_at: [usize; 2],
+    cb_at: usize,
+    cr_at: usize,
     y_offset: i32,
     y_gain: i32,
     cr_r: i32,
@@ -55,9 +83,10 @@ pub struct YuyvToRgb {
     cb_b: i32,
 }
 
-impl YuyvToRgb {
-    /// A converter from `src_w × src_h` YUYV with `stride_bytes` per line to `3 × dst_h × dst_w`.
-    /// `src_w` must be even (YUYV pairs pixels) and the stride must hold a line.
+impl Yuv422ToRgb {
+    /// A converter from `src_w × src_h` YUYV with `stride_bytes` per line to `3 × dst_h × dst_w`
+    /// (another byte order: [`Yuv422ToRgb::with_packing`]). `src_w` must be even (4:2:2 pairs
+    /// pixels) and the stride must hold a line.
     pub fn new(
         src_w: usize,
         src_h: usize,
@@ -100,6 +129,9 @@ impl YuyvToRgb {
             cols: spans(src_w, dst_w),
             rows: spans(src_h, dst_h),
             acc: vec![0; 3 * dst_w],
+            y_at: Packing::Yuyv.offsets().0,
+            cb_at: Packing::Yuyv.offsets().1,
+            cr_at: Packing::Yuyv.offsets().2,
             y_offset,
             y_gain: fixed(y_scale),
             cr_r: fixed(c_scale * 2.0 * (1.0 - kr)),
@@ -107,6 +139,12 @@ impl YuyvToRgb {
             cr_g: fixed(c_scale * 2.0 * (1.0 - kr) * kr / kg),
             cb_b: fixed(c_scale * 2.0 * (1.0 - kb)),
         })
+    }
+
+    /// The same conversion for frames packed as `packing`.
+    pub fn with_packing(mut self, packing: Packing) -> Self {
+        (self.y_at, self.cb_at, self.cr_at) = packing.offsets();
+        self
     }
 
     /// Bytes a frame must at least have (the last line need not be padded).
@@ -145,11 +183,11 @@ impl YuyvToRgb {
                 for (ox, &(x0, x1)) in self.cols.iter().enumerate() {
                     let (mut y, mut cb, mut cr) = (0u32, 0u32, 0u32);
                     for sx in x0 as usize..x1 as usize {
-                        // Y0 Cb Y1 Cr: pixel sx has its own Y' and the chroma of its pair.
+                        // Pixel sx has its own Y' and the chroma of its pair.
                         let pair = 4 * (sx / 2);
-                        y += u32::from(line[2 * sx]);
-                        cb += u32::from(line[pair + 1]);
-                        cr += u32::from(line[pair + 3]);
+                        y += u32::from(line[pair + self.y_at[sx & 1]]);
+                        cb += u32::from(line[pair + self.cb_at]);
+                        cr += u32::from(line[pair + self.cr_at]);
                     }
                     self.acc[3 * ox] += y;
                     self.acc[3 * ox + 1] += cb;
@@ -197,7 +235,7 @@ mod tests {
             [41, 240, 41, 110],
             [235, 128, 235, 128],
         ]);
-        let mut c = YuyvToRgb::new(8, 1, 16, 1, 8, Matrix::Bt601, Range::Limited).unwrap();
+        let mut c = Yuv422ToRgb::new(8, 1, 16, 1, 8, Matrix::Bt601, Range::Limited).unwrap();
         let mut out = [0u8; 24];
         c.convert(&src, &mut out).unwrap();
         let want = [[255, 0, 0], [0, 255, 0], [0, 0, 255], [255, 255, 255]];
@@ -219,7 +257,7 @@ mod tests {
         // Pair 0 grey (Y'=126, no chroma), pair 1 blue. A pixel reading the next pair's chroma
         // (or Cb/Cr swapped) would turn pixel 1 blue or the blue pair orange.
         let src = line(&[[126, 128, 126, 128], [41, 240, 41, 110]]);
-        let mut c = YuyvToRgb::new(4, 1, 8, 1, 4, Matrix::Bt601, Range::Limited).unwrap();
+        let mut c = Yuv422ToRgb::new(4, 1, 8, 1, 4, Matrix::Bt601, Range::Limited).unwrap();
         let mut out = [0u8; 12];
         c.convert(&src, &mut out).unwrap();
         // Grey: 255/219·(126-16) = 128.08.
@@ -231,6 +269,35 @@ mod tests {
     }
 
     #[test]
+    fn every_byte_order_reads_its_own_positions() {
+        // One pair: left pixel grey (Y'=126), right pixel white (Y'=235), chroma of blue
+        // (Cb=240, Cr=110), laid out in each order. Every order must give the same two pixels.
+        let (y0, y1, cb, cr) = (126u8, 235u8, 240u8, 110u8);
+        let cases = [
+            (Packing::Yuyv, [y0, cb, y1, cr]),
+            (Packing::Uyvy, [cb, y0, cr, y1]),
+            (Packing::Yvyu, [y0, cr, y1, cb]),
+            (Packing::Vyuy, [cr, y0, cb, y1]),
+        ];
+        let mut want = None;
+        for (packing, bytes) in cases {
+            let mut c = Yuv422ToRgb::new(2, 1, 4, 1, 2, Matrix::Bt601, Range::Limited)
+                .unwrap()
+                .with_packing(packing);
+            let mut out = [0u8; 6];
+            c.convert(&bytes, &mut out).unwrap();
+            // Y' 126 + blue chroma: R = 128 + 1.596·(-18) = 99, B = 128 + 2.017·112 → 255;
+            // the right pixel is brighter in every channel.
+            assert!(
+                out[0].abs_diff(99) <= 1 && out[4] == 255,
+                "{packing:?}: {out:?}"
+            );
+            assert!(out[1] > out[0] && out[3] > out[2], "{packing:?}: {out:?}");
+            assert_eq!(*want.get_or_insert(out), out, "{packing:?}");
+        }
+    }
+
+    #[test]
     fn box_filter_averages_each_output_pixels_own_block() {
         // 4x2 grey source (Cb = Cr = 128), lines padded to 12 bytes; 2x1 output.
         //   line 0: Y' 16 16 235 235 | pad     line 1: Y' 16 16 125 125 | pad
@@ -239,7 +306,7 @@ mod tests {
         src.extend(line(&[[16, 128, 16, 128], [235, 128, 235, 128]]));
         src.extend([9, 9, 9, 9]);
         src.extend(line(&[[16, 128, 16, 128], [125, 128, 125, 128]]));
-        let mut c = YuyvToRgb::new(4, 2, 12, 1, 2, Matrix::Bt601, Range::Limited).unwrap();
+        let mut c = Yuv422ToRgb::new(4, 2, 12, 1, 2, Matrix::Bt601, Range::Limited).unwrap();
         let mut out = [0u8; 6];
         c.convert(&src, &mut out).unwrap();
         assert_eq!(out, [0, 191, 0, 191, 0, 191]);
@@ -248,7 +315,7 @@ mod tests {
     #[test]
     fn growing_repeats_the_nearest_pixel() {
         let src = line(&[[235, 128, 16, 128]]);
-        let mut c = YuyvToRgb::new(2, 1, 4, 2, 4, Matrix::Bt601, Range::Full).unwrap();
+        let mut c = Yuv422ToRgb::new(2, 1, 4, 2, 4, Matrix::Bt601, Range::Full).unwrap();
         let mut out = [0u8; 24];
         c.convert(&src, &mut out).unwrap();
         // Full range: Y' is the value itself; each source pixel covers two columns, both rows.
@@ -271,7 +338,7 @@ mod tests {
         // The same codes (Y'=81 Cb=90 Cr=240, 601's red) through the 709 matrix give more red and
         // less green loss: R = 1.164·65 + 1.793·112 > 255, G = 1.164·65 - 0.213·(-38) - 0.533·112.
         let src = line(&[[81, 90, 81, 240]]);
-        let mut c = YuyvToRgb::new(2, 1, 4, 1, 2, Matrix::Bt709, Range::Limited).unwrap();
+        let mut c = Yuv422ToRgb::new(2, 1, 4, 1, 2, Matrix::Bt709, Range::Limited).unwrap();
         let mut out = [0u8; 6];
         c.convert(&src, &mut out).unwrap();
         assert_eq!(out[0], 255);
@@ -281,12 +348,12 @@ mod tests {
 
     #[test]
     fn short_frames_and_wrong_buffers_are_refused() {
-        let mut c = YuyvToRgb::new(4, 2, 8, 2, 2, Matrix::Bt601, Range::Limited).unwrap();
+        let mut c = Yuv422ToRgb::new(4, 2, 8, 2, 2, Matrix::Bt601, Range::Limited).unwrap();
         let e = c.convert(&[0u8; 15], &mut [0u8; 12]).unwrap_err();
         assert!(e.contains("short frame: 15 bytes"), "{e}");
         let e = c.convert(&[0u8; 16], &mut [0u8; 11]).unwrap_err();
         assert!(e.contains("needs 12"), "{e}");
-        assert!(YuyvToRgb::new(3, 2, 8, 2, 2, Matrix::Bt601, Range::Limited).is_err());
-        assert!(YuyvToRgb::new(4, 2, 7, 2, 2, Matrix::Bt601, Range::Limited).is_err());
+        assert!(Yuv422ToRgb::new(3, 2, 8, 2, 2, Matrix::Bt601, Range::Limited).is_err());
+        assert!(Yuv422ToRgb::new(4, 2, 7, 2, 2, Matrix::Bt601, Range::Limited).is_err());
     }
 }

@@ -7,13 +7,14 @@
 //! filled buffers are returned unread, so a capture thread that sleeps between frames still gets a
 //! fresh image, never a queue of old ones.
 //!
-//! Only YUYV is decoded: nearly every USB/UVC camera offers it, and it needs no decoder. MJPEG
-//! (and anything else) is refused at open with the formats the device does offer.
+//! Only packed 4:2:2 (YUYV, UYVY, YVYU, VYUY) is decoded: nearly every USB/UVC camera offers YUYV,
+//! and none of them needs a decoder. MJPEG (and anything else) is refused at open with the formats
+//! the device does offer.
 
 mod convert;
 mod sys;
 
-pub use convert::{Matrix, Range, YuyvToRgb, spans};
+pub use convert::{Matrix, Packing, Range, Yuv422ToRgb, spans};
 
 use crate::frames::FrameSource;
 use nix::errno::Errno;
@@ -22,8 +23,17 @@ use std::os::fd::AsFd;
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
-/// The pixel formats this source can turn into RGB.
-pub const SUPPORTED_FORMATS: &[[u8; 4]] = &[*b"YUYV"];
+/// The pixel formats this source can turn into RGB, in the order it prefers them.
+pub const SUPPORTED_FORMATS: &[[u8; 4]] = &[*b"YUYV", *b"UYVY", *b"YVYU", *b"VYUY"];
+
+/// The byte order of a supported fourcc.
+fn packing_of(fourcc: u32) -> Option<Packing> {
+    [Packing::Yuyv, Packing::Uyvy, Packing::Yvyu, Packing::Vyuy]
+        .into_iter()
+        .zip(SUPPORTED_FORMATS)
+        .find(|&(_, f)| sys::fourcc(f) == fourcc)
+        .map(|(p, _)| p)
+}
 
 /// What went wrong with the camera; every variant names the device.
 #[derive(Debug, thiserror::Error)]
@@ -110,8 +120,9 @@ pub fn monotonic_now_us() -> u64 {
 /// Knobs of [`V4l2Source::open`]; the defaults fit a USB webcam.
 #[derive(Debug, Clone)]
 pub struct CameraOptions {
-    /// Pixel format fourcc to negotiate (only `YUYV` is decoded).
-    pub fourcc: [u8; 4],
+    /// Pixel format fourcc to negotiate; `None` takes the first of [`SUPPORTED_FORMATS`] the
+    /// device offers. Packed 4:2:2 only: MJPEG and the rest are refused with the device's list.
+    pub fourcc: Option<[u8; 4]>,
     /// Driver buffers to request (the driver may grant more or fewer).
     pub buffers: u32,
     /// Longest wait for one frame before [`CameraError::Timeout`].
@@ -124,7 +135,7 @@ pub struct CameraOptions {
 impl Default for CameraOptions {
     fn default() -> Self {
         Self {
-            fourcc: *b"YUYV",
+            fourcc: None,
             buffers: 4,
             frame_timeout_ms: 2000,
             frame_rate_hz: None,
@@ -250,7 +261,7 @@ pub struct V4l2Source {
     // Field order matters on drop: the mappings go before the file descriptor closes.
     maps: Vec<sys::Mapping>,
     file: File,
-    converter: YuyvToRgb,
+    converter: Yuv422ToRgb,
     negotiated: Negotiated,
     last: Option<FrameStamp>,
     frames: u64,
@@ -326,27 +337,40 @@ impl V4l2Source {
         } else {
             offered_names.join(", ")
         };
-        let want = sys::fourcc(&opts.fourcc);
+        let supported_list = SUPPORTED_FORMATS
+            .iter()
+            .map(|f| sys::fourcc_str(sys::fourcc(f)))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let want = match opts.fourcc.map(|f| sys::fourcc(&f)) {
+            Some(want) if packing_of(want).is_none() => {
+                return Err(CameraError::UnsupportedFormat {
+                    device: dev,
+                    requested: sys::fourcc_str(want),
+                    supported: supported_list,
+                    offered: offered_list,
+                });
+            }
+            Some(want) if !offered.contains(&want) => {
+                return Err(CameraError::FormatMissing {
+                    device: dev,
+                    requested: sys::fourcc_str(want),
+                    offered: offered_list,
+                });
+            }
+            Some(want) => want,
+            None => SUPPORTED_FORMATS
+                .iter()
+                .map(sys::fourcc)
+                .find(|f| offered.contains(f))
+                .ok_or_else(|| CameraError::FormatMissing {
+                    device: dev.clone(),
+                    requested: format!("any of {supported_list}"),
+                    offered: offered_list.clone(),
+                })?,
+        };
         let requested = sys::fourcc_str(want);
-        if !SUPPORTED_FORMATS.iter().any(|f| sys::fourcc(f) == want) {
-            return Err(CameraError::UnsupportedFormat {
-                device: dev,
-                requested,
-                supported: SUPPORTED_FORMATS
-                    .iter()
-                    .map(|f| sys::fourcc_str(sys::fourcc(f)))
-                    .collect::<Vec<_>>()
-                    .join(", "),
-                offered: offered_list,
-            });
-        }
-        if !offered.contains(&want) {
-            return Err(CameraError::FormatMissing {
-                device: dev,
-                requested,
-                offered: offered_list,
-            });
-        }
+        let packing = packing_of(want).unwrap_or(Packing::Yuyv);
 
         let sizes = enum_sizes(fd, want).map_err(ioctl("VIDIOC_ENUM_FRAMESIZES"))?;
         let (want_w, want_h) = (width as u32, height as u32);
@@ -384,7 +408,7 @@ impl V4l2Source {
             )));
         }
         let (matrix, range) = colour_of(&pix).map_err(bad)?;
-        let converter = YuyvToRgb::new(
+        let converter = Yuv422ToRgb::new(
             pix.width as usize,
             pix.height as usize,
             pix.bytesperline as usize,
@@ -393,7 +417,8 @@ impl V4l2Source {
             matrix,
             range,
         )
-        .map_err(bad)?;
+        .map_err(bad)?
+        .with_packing(packing);
 
         let frame_rate_hz =
             set_frame_rate(fd, opts.frame_rate_hz).map_err(ioctl("VIDIOC_S_PARM"))?;
