@@ -44,6 +44,19 @@ if command -v dynamind >/dev/null && [ -n "$bundle" ] && [ -n "$arm" ]; then
   [ -n "$fw" ] && kill "$fw" 2>/dev/null
   cat /out/camera-run.log
   echo "guest-vivid: dynamind run rc=$r in $(awk -v a="$t0" -v b="$t1" 'BEGIN{printf "%.1f", b-a}') s"
+  # vivid's output node is a real V4L2 device but no camera: refused at start-up, by name.
+  out=$(for d in /sys/class/video4linux/video*; do
+    [ "$(cat "$d/name" 2>/dev/null)" = vivid-000-vid-out ] && echo /dev/$(basename "$d") && break
+  done)
+  if [ -n "$out" ]; then
+    dynamind run --config /tmp/arm.toml --camera "$out" --ticks 1 > /tmp/out-node.log 2>&1
+    r2=$?
+    cat /tmp/out-node.log
+    if [ "$r2" -eq 0 ] || ! grep -q "camera $out: not a video capture device" /tmp/out-node.log; then
+      echo "guest-vivid: FAIL dynamind run --camera $out (an output node): rc=$r2, no named refusal"
+      rc=1
+    fi
+  fi
   used=$(sed -n 's/.*frames used \([0-9]*\).*/\1/p' /out/camera-run.log)
   # Every tick but the first few must have had a camera frame: the camera paced the loop.
   if [ "$r" -ne 0 ] || [ -z "$used" ] || [ "$used" -lt 20 ]; then
