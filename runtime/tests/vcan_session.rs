@@ -216,6 +216,26 @@ fn stat(out: &str, key: &str) -> u64 {
         .unwrap_or_else(|| panic!("{key:?} is not followed by a number in {line}"))
 }
 
+/// The frames of `capture` the controller sent: commands, its heartbeats, its faults.
+fn controller_frames(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<LogEntry> {
+    capture
+        .iter()
+        .filter(|e| {
+            let f = &e.frame;
+            matches!(
+                Message::decode(cfg, f.raw_id(), f.is_extended(), f.data()),
+                Ok(Message::JointCommand { .. }
+                    | Message::GripperCommand(_)
+                    | Message::ControllerHeartbeat(_))
+            ) || matches!(
+                Message::decode(cfg, f.raw_id(), f.is_extended(), f.data()),
+                Ok(Message::Fault(fr)) if fr.source == Source::Controller
+            )
+        })
+        .cloned()
+        .collect()
+}
+
 fn decoded(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<(u64, Message)> {
     capture
         .iter()
@@ -267,7 +287,7 @@ fn seeded_demo_episodes_over_the_bus_match_the_in_process_demo() {
     assert!(n >= 10, "at least 10 episodes");
     let mut summary = String::new();
     let (mut ok_bus, mut ok_demo, mut same) = (0, 0, 0);
-    let (mut frames, mut logged, mut missing_total) = (0, 0, 0);
+    let (mut frames, mut logged, mut missing_total, mut controller_sent) = (0, 0, 0, 0);
     let t0 = Instant::now();
     for (i, w) in want.iter().enumerate() {
         let ep = DemoEpisode::new(seed, family, i);
@@ -303,6 +323,10 @@ fn seeded_demo_episodes_over_the_bus_match_the_in_process_demo() {
         same += usize::from(success == demo_success && ticks == demo_ticks);
         let v = capture::check_capture(&cfg, &s.capture);
         let missing = capture::missing_from_capture(&s.runtime_log, &s.capture);
+        // And the other way: every frame the controller put on the bus (commands, heartbeats from
+        // the heartbeat thread, its faults) is in its own log.
+        let unlogged =
+            capture::missing_from_capture(&controller_frames(&cfg, &s.capture), &s.runtime_log);
         frames += s.capture.len();
         logged += s.runtime_log.len();
         missing_total += missing.len();
@@ -330,6 +354,11 @@ fn seeded_demo_episodes_over_the_bus_match_the_in_process_demo() {
         assert!(v.commands > 0, "episode {i}: no commands");
         assert!(v.problems.is_empty(), "episode {i}: {:#?}", v.problems);
         assert!(missing.is_empty(), "episode {i}: {missing:#?}");
+        assert!(
+            unlogged.is_empty(),
+            "episode {i}: sent but not logged: {unlogged:#?}"
+        );
+        controller_sent += controller_frames(&cfg, &s.capture).len();
     }
     let (rate_bus, rate_demo) = (
         100.0 * ok_bus as f64 / n as f64,
@@ -337,7 +366,7 @@ fn seeded_demo_episodes_over_the_bus_match_the_in_process_demo() {
     );
     let total = format!(
         "VCAN-EPISODES n={n} success_bus={rate_bus:.0}% success_demo={rate_demo:.0}% identical_outcomes={same}/{n} \
-         frames_captured={frames} runtime_logged={logged} missing={missing_total} wall_s={:.1}\n",
+         frames_captured={frames} runtime_logged={logged} missing={missing_total} controller_frames_on_bus={controller_sent} unlogged=0 wall_s={:.1}\n",
         t0.elapsed().as_secs_f64()
     );
     report(total.trim_end());
