@@ -778,6 +778,31 @@ mod tests {
     }
 
     #[test]
+    fn lockstep_ticks_move_the_world_by_their_dt_not_by_the_time_elapsed() {
+        let mut r = Rig::new();
+        let tick = |r: &mut Rig, dt_s: f32| {
+            let (cfg, out) = (&r.cfg, &mut r.out);
+            let mut emit =
+                |id: u32, data: &[u8]| out.push(Message::decode(cfg, id, false, data).unwrap());
+            r.fw.tick_with_dt(r.now_us, dt_s, &mut r.world, &mut emit);
+        };
+        tick(&mut r, 0.0);
+        // 400 ms later, with a fresh heartbeat and a command: a dt-0 tick reports, does not move.
+        r.now_us += 400_000;
+        r.heartbeat();
+        r.joint(0, 2.0);
+        tick(&mut r, 0.0);
+        assert_eq!(r.position(0), 0.0, "a dt-0 tick does not move the arm");
+        // A lockstep tick moves by exactly its dt (50 ms at the velocity limit), not the 410 ms
+        // since the first tick.
+        r.now_us += 10_000;
+        r.heartbeat();
+        tick(&mut r, 0.05);
+        let v = r.cfg.arm.joints[0].max_velocity_rad_s;
+        assert!((r.position(0) - v * 0.05).abs() < 2e-5, "{}", r.position(0));
+    }
+
+    #[test]
     fn arm_heartbeat_follows_its_period_and_feedback_every_tick() {
         let mut r = Rig::new();
         for _ in 0..100 {
