@@ -36,6 +36,9 @@ fn main() -> anyhow::Result<()> {
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &dev, 0);
         let mut img = vec![0u8; px];
         let mut e0: Vec<f32> = Vec::new();
+        // Closest approach to the target block and to any other block: tells "went to the wrong
+        // block" (instruction grounding) from "went to no block" (localisation, control).
+        let (mut min_target, mut min_other) = (f32::MAX, f32::MAX);
         println!("== episode {i}: {}", task.instruction(p));
         while !env.done() {
             env.observe(&mut img);
@@ -51,6 +54,13 @@ fn main() -> anyhow::Result<()> {
             let b = w.blocks()[bi].pos;
             let ee = w.end_effector();
             let dist = ((ee[0] - b[0]).powi(2) + (ee[1] - b[1]).powi(2)).sqrt();
+            min_target = min_target.min(dist);
+            for (j, o) in w.blocks().iter().enumerate() {
+                if j != bi {
+                    let d = ((ee[0] - o.pos[0]).powi(2) + (ee[1] - o.pos[1]).powi(2)).sqrt();
+                    min_other = min_other.min(d);
+                }
+            }
             if env.steps().is_multiple_of(every) {
                 println!(
                     "t {:3} act [{}] grip {:+.2} q [{}] ee-block {:.3} m carried {:?} w {:.2} cos(e_t,e_0) {:.3}",
@@ -74,7 +84,11 @@ fn main() -> anyhow::Result<()> {
             }
             env.step(&to_command(&rec.action))?;
         }
-        println!("success {} after {} ticks", env.success(), env.steps());
+        println!(
+            "success {} after {} ticks; closest approach: target block {min_target:.3} m, other blocks {min_other:.3} m",
+            env.success(),
+            env.steps()
+        );
     }
     Ok(())
 }
