@@ -176,6 +176,7 @@ mod tests {
 
     #[test]
     fn closed_loop_runs_and_counts() {
+        let _serial = crate::serial_test();
         // A small untrained model on the sim's 3-joint arm: the loop must run to the step budget
         // and report consistent counts (an untrained policy essentially never succeeds).
         let mut spec = tiny_spec();
@@ -218,6 +219,7 @@ mod tests {
 
     #[test]
     fn the_expert_solves_the_eval_worlds_through_to_command() {
+        let _serial = crate::serial_test();
         // Sanity of the evaluation itself: on exactly the worlds `evaluate` lays out (same seeds,
         // same step budget) the scripted expert, its actions passed through `to_command` as a
         // policy's are, succeeds — so a policy's failures are the policy's, not the harness's.

@@ -286,6 +286,7 @@ mod tests {
 
     #[test]
     fn step_by_step_matches_one_full_sequence_forward() {
+        let _serial = crate::serial_test();
         // What training computes in one causal pass over a left-aligned sequence must be what
         // inference computes tick by tick with fixed-shape rings — including after the frame ring
         // (L = 4) and the dynamics ring (K = 4 windows of C = 2) have wrapped.

@@ -34,3 +34,12 @@ pub mod model;
 pub mod plot;
 pub mod rng;
 pub mod train;
+
+/// Serialises this crate's tests that run burn: run concurrently in one process, a resumed
+/// training run's losses came out different from the uninterrupted run's (the suspect is burn's
+/// process-global state; production runs one training or eval per process). Taken by every test.
+#[cfg(test)]
+pub(crate) fn serial_test() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}

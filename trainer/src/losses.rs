@@ -161,6 +161,7 @@ mod tests {
 
     #[test]
     fn fusion_is_the_score_weighted_mean_per_window() {
+        let _serial = crate::serial_test();
         // One sequence, 2 windows of C = 2 frames, D = 2.
         // window 1: e = (1, 0) w 0.25, (0, 1) w 0.75 → (0.25, 0.75)
         // window 2: e = (2, 2) w 0.5, (4, 0) w 0.5 → (3, 1)
@@ -175,6 +176,7 @@ mod tests {
 
     #[test]
     fn consistency_loss_by_hand() {
+        let _serial = crate::serial_test();
         // q = (1, 0). Seq 0: h1 = (1, 0) cos 1, h2 = (0, 3) cos 0 → D = 0.5 (mean of cosines);
         // seq 1: h1 = (1, 1) cos 1/√2, h2 masked out → D = 0.7071068. L = −(0.5 + 0.7071068)/2.
         let h = tensor(vec![1., 0., 0., 3., 1., 1., 9., 9.], [2, 2, 2], &dev());
@@ -192,6 +194,7 @@ mod tests {
 
     #[test]
     fn saliency_loss_is_a_hinge_by_hand() {
+        let _serial = crate::serial_test();
         // q = (1, 0). Seq 0: D(H) = cos((0,1), q) = 0, D(V) = cos((1,0), q) = 1 → max(0, 1 − 0) = 1.
         // Seq 1: D(H) = 1, D(V) = cos((1,1), q) = 0.7071 → max(0, −0.29) = 0. Mean = 0.5.
         let h = tensor(vec![0., 1., 1., 0.], [2, 1, 2], &dev());
@@ -206,6 +209,7 @@ mod tests {
 
     #[test]
     fn highest_variance_frame_per_window() {
+        let _serial = crate::serial_test();
         // 2 windows × C = 3 × D = 2: variances (0, 1, 0.25) and (4, 0, 0).
         let e = [
             0., 0., -1., 1., 0.5, 0., /* w2 */ 2., -2., 5., 5., 3., 3.,
@@ -215,6 +219,7 @@ mod tests {
 
     #[test]
     fn masked_mse_and_action_losses_by_hand() {
+        let _serial = crate::serial_test();
         let p = tensor(vec![1., 1., 0., 0.], [1, 2, 2], &dev());
         let t = tensor(vec![0., 3., 5., 5.], [1, 2, 2], &dev());
         // Row 0: ((1)² + (2)²)/2 = 2.5; row 1 masked.

@@ -387,6 +387,7 @@ mod tests {
 
     #[test]
     fn causal_mask_by_hand() {
+        let _serial = crate::serial_test();
         let m = host(causal_mask(3, &Device::flex()));
         assert_eq!(
             m,
@@ -396,6 +397,7 @@ mod tests {
 
     #[test]
     fn attention_with_one_memory_token_is_its_projected_value() {
+        let _serial = crate::serial_test();
         // With a single memory token softmax is exactly 1, so every query gets o(v(mem)).
         let dev = Device::flex();
         let att = {
@@ -416,6 +418,7 @@ mod tests {
 
     #[test]
     fn later_slots_never_change_earlier_outputs() {
+        let _serial = crate::serial_test();
         // The causal masks: the actor's output at frame slot i and the reasoner's at token j must
         // not depend on anything after them, which is what makes left-aligned padding harmless.
         let spec = tiny_spec();
@@ -463,6 +466,7 @@ mod tests {
 
     #[test]
     fn tensor_names_and_shapes_are_the_contract() {
+        let _serial = crate::serial_test();
         let spec = default_spec();
         let dev = Device::flex();
         let dir = tempfile::tempdir().unwrap();

@@ -630,6 +630,7 @@ mod tests {
 
     #[test]
     fn hybrid_schedule_and_lr() {
+        let _serial = crate::serial_test();
         let mut cfg = TrainConfig::new(tiny_spec(), 100, 0);
         cfg.hybrid = Hybrid {
             start_prob: 1.0,
@@ -646,6 +647,7 @@ mod tests {
 
     #[test]
     fn tiny_model_loss_falls() {
+        let _serial = crate::serial_test();
         let spec = tiny_spec();
         let eps = synthetic_episodes(&spec, 8, 16, 1);
         let mut cfg = TrainConfig::new(spec, 60, 7);
@@ -673,6 +675,7 @@ mod tests {
 
     #[test]
     fn resume_continues_exactly() {
+        let _serial = crate::serial_test();
         let spec = tiny_spec();
         let eps = synthetic_episodes(&spec, 4, 8, 2);
         let mut cfg = TrainConfig::new(spec, 6, 3);
