@@ -103,7 +103,7 @@ fn a_copied_binary_runs_the_demo_on_its_built_in_bundle() {
     let dir = tempfile::tempdir().unwrap();
     let bin = dir.path().join("dynamind");
     std::fs::copy(env!("CARGO_BIN_EXE_dynamind"), &bin).unwrap();
-    let out = std::process::Command::new(&bin)
+    let out = common::target_exe(&bin)
         .args(["demo", "--episodes", "1", "--families", "reach"])
         .current_dir(dir.path())
         .output()

@@ -11,7 +11,12 @@ use std::path::{Path, PathBuf};
 /// host kernel cannot exec an aarch64 binary by itself (no binfmt_misc on these machines), so the
 /// script names the emulator in `DYNAMIND_TEST_RUNNER`; natively it is unset.
 pub fn dynamind() -> std::process::Command {
-    let exe = env!("CARGO_BIN_EXE_dynamind");
+    target_exe(Path::new(env!("CARGO_BIN_EXE_dynamind")))
+}
+
+/// A command running `exe`, a binary built for the test's target (through the emulator named
+/// in `DYNAMIND_TEST_RUNNER` when there is one, as [`dynamind`]).
+pub fn target_exe(exe: &Path) -> std::process::Command {
     match std::env::var_os("DYNAMIND_TEST_RUNNER") {
         Some(runner) if !runner.is_empty() => {
             let mut cmd = std::process::Command::new(runner);
