@@ -79,7 +79,8 @@ fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {
 }
 
 /// The bundle built into the binary is the committed demo-int8, byte for byte in effect: the same
-/// spec and the same actions, tick by tick, on the golden episodes.
+/// spec and the same actions, tick by tick (12 ticks: three window closes at C = 4 — enough to
+/// tell two bundles apart, and cheap under the aarch64 emulator).
 #[test]
 fn built_in_demo_bundle_is_the_committed_demo_int8() {
     let episodes = common::golden_file(&repo().join("runtime/bundles/golden.safetensors"));
@@ -90,7 +91,7 @@ fn built_in_demo_bundle_is_the_committed_demo_int8() {
     let ep = &episodes[0];
     disk.reset(&ep.instruction).unwrap();
     built_in.reset(&ep.instruction).unwrap();
-    for img in &ep.images {
+    for img in ep.images.iter().take(12) {
         let want = disk.step(img).unwrap().to_vec();
         assert_eq!(built_in.step(img).unwrap(), want.as_slice());
     }
