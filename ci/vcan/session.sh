@@ -30,7 +30,12 @@ done
 T=aarch64-unknown-linux-gnu
 BIN=target/$T/debug
 T0=$(date +%s)
-nice -n 10 cargo build --target $T -p dynamind-runtime -p dynamind-sim --bins
+# The package selection of ci/aarch64-tests.sh (same features → no rebuild of tract; building
+# the runtime's test targets builds its binary); the sim has no tract, so building it alone is cheap.
+PKGS="-p dynamind-firmware-config -p dynamind-runtime"
+# shellcheck disable=SC2086
+nice -n 10 cargo test --no-run --target $T $PKGS
+nice -n 10 cargo build --target $T -p dynamind-sim --bin dynamind-sim
 D=target/vcan-session/episodes
 rm -rf "$D"; mkdir -p "$D"
 cp -r runtime/bundles/demo-int8 "$D/"
@@ -40,7 +45,7 @@ QEMU_CPU=cortex-a72 qemu-aarch64-static "$BIN/dynamind" demo --bundle "$D/demo-i
   --seed "$SEED" --families "$FAMILY" --episodes "$N" --json "$D/expected.json" | tail -8
 T2=$(date +%s)
 W=${VCAN_WORK:-target/vcan-qemu/aarch64}
-ci/vcan/run.sh --arch aarch64 --smp 2 --timeout 600 --work "$W" --guest ci/vcan/guest-session.sh --tests "-p dynamind-runtime --test vcan_session" \
+ci/vcan/run.sh --arch aarch64 --smp 2 --timeout 600 --work "$W" --guest ci/vcan/guest-session.sh --tests "$PKGS --test vcan_session" \
   --bin "$BIN/dynamind" --bin "$BIN/dynamind-sim" --data "$D"
 T3=$(date +%s)
 grep -a -h 'VCAN-EPISODES\|VCAN-FAULT' "$W/serial.log" | tr -d '\r' || true
