@@ -49,7 +49,8 @@ while [ $# -gt 0 ]; do
     *) echo "vcan: unknown option '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-W=${W:-$ROOT/target/vcan-qemu/$ARCH}
+# Absolute: the harness cds into it and names files under it afterwards.
+W=$(realpath -m "${W:-$ROOT/target/vcan-qemu/$ARCH}")
 T0=$(date +%s.%N)
 since() { awk -v a="$(date +%s.%N)" -v b="$1" 'BEGIN{printf "%.1f", a-b}'; }
 say() { echo "[vcan $ARCH $(since "$T0")s] $*"; }
