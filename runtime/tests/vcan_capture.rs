@@ -166,11 +166,10 @@ pub(crate) fn missing_from_capture(runtime_log: &[LogEntry], capture: &[LogEntry
     missing
 }
 
-/// Fault case "e-stop frame sent with cansend": within one control period of the first operator
-/// stop, the controller's heartbeats say EStopped and no joint target moves again, until a reset.
-/// Returns the problems found (empty = latched in time).
-pub(crate) fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<String> {
-    let decoded: Vec<(u64, Message)> = capture
+/// The frames of `capture` that decode with `cfg`'s protocol, with their times (others skipped:
+/// the checks that need every frame to decode report those themselves).
+pub(crate) fn decoded(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<(u64, Message)> {
+    capture
         .iter()
         .filter_map(|e| {
             let f = &e.frame;
@@ -178,7 +177,14 @@ pub(crate) fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec
                 .ok()
                 .map(|m| (e.time_us, m))
         })
-        .collect();
+        .collect()
+}
+
+/// Fault case "e-stop frame sent with cansend": within one control period of the first operator
+/// stop, the controller's heartbeats say EStopped and no joint target moves again, until a reset.
+/// Returns the problems found (empty = latched in time).
+pub(crate) fn check_estop_latch(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<String> {
+    let decoded = decoded(cfg, capture);
     let Some(t_stop) = decoded.iter().find_map(|(t, m)| match m {
         Message::EStop(r) if r.command == EStopCommand::Stop && r.source == Source::Operator => {
             Some(*t)

@@ -236,18 +236,6 @@ fn controller_frames(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<LogEntry> 
         .collect()
 }
 
-fn decoded(cfg: &DeviceConfig, capture: &[LogEntry]) -> Vec<(u64, Message)> {
-    capture
-        .iter()
-        .filter_map(|e| {
-            let f = &e.frame;
-            Message::decode(cfg, f.raw_id(), f.is_extended(), f.data())
-                .ok()
-                .map(|m| (e.time_us, m))
-        })
-        .collect()
-}
-
 /// Prints a result line past libtest's output capture (a passing test's `println!` is swallowed),
 /// so the guest's serial log carries every measurement.
 fn report(line: &str) {
@@ -436,7 +424,7 @@ fn cansend_estop_latches_within_one_tick_and_a_reset_resumes() {
     assert!(problems.is_empty(), "{problems:#?}");
     assert_eq!(stat(&s.runtime_out, "e-stops"), 1, "{}", s.runtime_out);
     // After the reset the policy drives again: heartbeats say Running and joint targets move.
-    let msgs = decoded(&cfg, &s.capture);
+    let msgs = capture::decoded(&cfg, &s.capture);
     let t_reset = msgs
         .iter()
         .find_map(|(t, m)| {
@@ -525,7 +513,7 @@ fn a_frozen_runtime_makes_the_firmware_hold_and_both_recover() {
     let (gaps, problems) = capture::check_heartbeat_loss_hold(&cfg, &s.capture);
     assert_eq!(gaps, 1, "exactly the provoked heartbeat gap");
     assert!(problems.is_empty(), "{problems:#?}");
-    let msgs = decoded(&cfg, &s.capture);
+    let msgs = capture::decoded(&cfg, &s.capture);
     let lost = msgs.iter().find_map(|(t, m)| match m {
         Message::Fault(f) if f.source == Source::Arm && f.code == FaultCode::HeartbeatLost => {
             Some(*t)
@@ -585,7 +573,7 @@ fn link_down_mid_episode_holds_reports_and_recovers() {
         s.runtime_out
     );
     assert!(stat(&s.runtime_out, "send errors") > 0);
-    let msgs = decoded(&cfg, &s.capture);
+    let msgs = capture::decoded(&cfg, &s.capture);
     // Reported once the bus carries frames again: the controller's InterfaceDown warning.
     let down_report = msgs.iter().find_map(|(t, m)| match m {
         Message::Fault(f)
