@@ -122,17 +122,7 @@ fn check_prints_the_frames_it_would_send() {
     );
     let path = dir.path().join("edge.toml");
     std::fs::write(&path, text).unwrap();
-    let out = common::dynamind()
-        .args(["check", "--config"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = common::stdout_ok(common::dynamind().args(["check", "--config"]).arg(&path));
     // Heartbeat, 3 joint commands and the gripper, then hold + disable + shutdown fault + heartbeat.
     assert!(stdout.contains("vcan0 700#"), "{stdout}");
     assert_eq!(stdout.matches("vcan0 101#").count(), 3, "{stdout}");

@@ -104,16 +104,10 @@ fn a_copied_binary_runs_the_demo_on_its_built_in_bundle() {
     let dir = tempfile::tempdir().unwrap();
     let bin = dir.path().join("dynamind");
     std::fs::copy(env!("CARGO_BIN_EXE_dynamind"), &bin).unwrap();
-    let out = common::target_exe(&bin)
-        .args(["demo", "--episodes", "1", "--families", "reach"])
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
+    let stdout = common::stdout_ok(
+        common::target_exe(&bin)
+            .args(["demo", "--episodes", "1", "--families", "reach"])
+            .current_dir(dir.path()),
     );
     assert!(stdout.contains("built-in demo-int8"), "{stdout}");
     assert!(stdout.contains("reach"), "{stdout}");

@@ -16,7 +16,7 @@ use dynamind_sim::dataset::{Split, record};
 use dynamind_sim::tasks::TaskFamily;
 use dynamind_trainer::model::tiny_spec;
 use dynamind_trainer::train::TrainConfig;
-use embedded_can::{Frame as _, Id};
+use embedded_can::Frame as _;
 use std::path::Path;
 use std::process::Command;
 
@@ -170,11 +170,8 @@ fn sim_data_trains_exports_to_int8_and_drives_the_sim_arm_over_can() {
     let mut last: Vec<Option<f32>> = vec![None; cfg.arm.joints.len()];
     let mut commands = 0;
     for e in &log {
-        let (id, extended) = match e.frame.id() {
-            Id::Standard(s) => (u32::from(s.as_raw()), false),
-            Id::Extended(x) => (x.as_raw(), true),
-        };
-        let msg = Message::decode(&cfg, id, extended, e.frame.data())
+        let f = &e.frame;
+        let msg = Message::decode(&cfg, f.raw_id(), f.is_extended(), f.data())
             .unwrap_or_else(|err| panic!("{}: {err}", e.time_us));
         if let Message::JointCommand { joint, repr } = msg {
             let j = &cfg.arm.joints[usize::from(joint)];

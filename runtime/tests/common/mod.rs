@@ -27,6 +27,18 @@ pub fn target_exe(exe: &Path) -> std::process::Command {
     }
 }
 
+/// Runs `cmd`, asserts it exited 0 (showing its output if not) and returns its stdout.
+pub fn stdout_ok(cmd: &mut std::process::Command) -> String {
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{cmd:?}: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// A run dir + exported bundle in a temp dir.
 pub struct Fixture {
     pub _dir: tempfile::TempDir,
