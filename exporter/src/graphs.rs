@@ -8,7 +8,8 @@ use crate::onnx::{Attr, Builder};
 use crate::quant::{self, ConvForm, Forms, LinearForm};
 use crate::weights::Weights;
 use dynamind_firmware_config::model::{
-    CONV_KERNEL, CONV_PADDING, GraphRole, ModelSpec, QuantParam, Weighting,
+    CONV_KERNEL, CONV_PADDING, EncoderHead, GraphRole, ModelSpec, QuantParam, Weighting,
+    keypoint_coord,
 };
 
 /// A built graph: the ONNX bytes, its parameter count and its quantisation parameters.
@@ -21,7 +22,8 @@ pub struct Built {
     pub quantisation: Vec<QuantParam>,
 }
 
-/// Per-conv-layer activation maxima (after ReLU) measured on calibration frames.
+/// Per-conv-layer activation maxima (after ReLU; the largest magnitude for a spatial-softmax
+/// head's last layer, which has none) measured on calibration frames.
 #[derive(Debug, Clone, Default)]
 pub struct Calibration {
     /// One value per conv layer.
@@ -115,6 +117,36 @@ impl<'a> G<'a> {
                 self.b.op("Add", &[&y, &bias], vec![])
             }
         }
+    }
+
+    /// The spatial-softmax head over the last conv's f32 logits `[1, C, h, w]` → `[1, 3C]`
+    /// (firmware-config `EncoderHead::SpatialSoftmax`: keypoints `x_c, y_c` interleaved, then the
+    /// per-channel peaks).
+    fn keypoints(&mut self, logits: &str) -> String {
+        let c = self.spec.last_conv_channels();
+        let (h, w) = self.spec.conv_output_hw();
+        let planes = self.b.reshape(logits, &[c as i64, (h * w) as i64]);
+        let p = self
+            .b
+            .op("Softmax", &[&planes], vec![("axis", Attr::Int(-1))]);
+        let mut grid = Vec::with_capacity(h * w * 2);
+        for i in 0..h {
+            for j in 0..w {
+                grid.push(keypoint_coord(j, w));
+                grid.push(keypoint_coord(i, h));
+            }
+        }
+        let grid = self.b.const_f32("keypoint_grid", &[h * w, 2], &grid);
+        let xy = self.b.op("MatMul", &[&p, &grid], vec![]);
+        let xy = self.b.reshape(&xy, &[1, 2 * c as i64]);
+        let peaks = self.b.op(
+            "ReduceMax",
+            &[&planes],
+            vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(0))],
+        );
+        let peaks = self.b.reshape(&peaks, &[1, c as i64]);
+        self.b
+            .op("Concat", &[&xy, &peaks], vec![("axis", Attr::Int(1))])
     }
 
     fn layer_norm(&mut self, x: &str, name: &str) -> String {
@@ -223,6 +255,8 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let mut c_in = 3usize;
     let kernel = || Attr::Ints(vec![CONV_KERNEL as i64; 2]);
     let flat = spec.conv_flat_dim() as i64;
+    let keypoints = spec.encoder_head == EncoderHead::SpatialSoftmax;
+    let last = spec.conv_channels.len() - 1;
     let x_flat: String;
     // `fc_input_scale` carries the u8 conv output's scale when the conv stack ends quantised.
     let mut fc_input_scale: Option<f32> = None;
@@ -257,10 +291,18 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                         ("strides", Attr::Ints(vec![i64::from(st); 2])),
                     ],
                 );
-                x = g.b.op("Relu", &[&y], vec![]);
+                x = if keypoints && i == last {
+                    y
+                } else {
+                    g.b.op("Relu", &[&y], vec![])
+                };
                 c_in = co;
             }
-            x_flat = g.b.reshape(&x, &[1, flat]);
+            x_flat = if keypoints {
+                g.keypoints(&x)
+            } else {
+                g.b.reshape(&x, &[1, flat])
+            };
         }
         ConvForm::QLinear => {
             // The u8 image is already the quantised input: value v stands for (v − 128)/127.5,
@@ -282,7 +324,14 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 let per = c_in * CONV_KERNEL * CONV_KERNEL;
                 let (wq, w_scales) = quant::per_row_u8(wt, co, per);
                 let y_max = cal.conv_max.get(i).copied().unwrap_or(1.0).max(1e-6);
-                let y_scale = y_max / 255.0;
+                // Output zero point 0 on u8: the saturation at 0 is the ReLU. A keypoint head's
+                // last layer has no ReLU: symmetric around 128 instead.
+                let signed = keypoints && i == last;
+                let (y_scale, y_zp) = if signed {
+                    (y_max / 127.0, 128u8)
+                } else {
+                    (y_max / 255.0, 0u8)
+                };
                 let bias_q: Vec<i32> = (0..co)
                     .map(|o| {
                         let mut b = bs[o];
@@ -302,7 +351,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 g.q.push(QuantParam {
                     tensor: format!("encoder.convs.{i}.output"),
                     scale: vec![y_scale],
-                    zero_point: vec![0],
+                    zero_point: vec![i32::from(y_zp)],
                     axis: None,
                 });
                 let wn = g.b.weight_u8(&wname, &[co, c_in, 4, 4], wq);
@@ -314,8 +363,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 let ws = g.b.const_f32("w_scale", &[co], &w_scales);
                 let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
                 let ys = g.b.const_f32("y_scale", &[], &[y_scale]);
-                let yz = g.b.const_u8("y_zp", &[], &[0]);
-                // Output zero point 0 on u8: the saturation at 0 is the ReLU.
+                let yz = g.b.const_u8("y_zp", &[], &[y_zp]);
                 x = g.b.op(
                     "QLinearConv",
                     &[&x, &xs, &xz, &wn, &ws, &wz, &ys, &yz, &bn],
@@ -326,17 +374,24 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     ],
                 );
                 x_scale = y_scale;
-                x_zp = 0;
+                x_zp = y_zp;
                 c_in = co;
             }
-            let xr = g.b.reshape(&x, &[1, flat]);
-            if forms.encoder_fc == LinearForm::DynamicInt8 {
-                x_flat = xr;
-                fc_input_scale = Some(x_scale);
-            } else {
+            if keypoints {
                 let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
-                let xz = g.b.const_u8("x_zp", &[], &[0]);
-                x_flat = g.b.op("DequantizeLinear", &[&xr, &xs, &xz], vec![]);
+                let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
+                let logits = g.b.op("DequantizeLinear", &[&x, &xs, &xz], vec![]);
+                x_flat = g.keypoints(&logits);
+            } else {
+                let xr = g.b.reshape(&x, &[1, flat]);
+                if forms.encoder_fc == LinearForm::DynamicInt8 {
+                    x_flat = xr;
+                    fc_input_scale = Some(x_scale);
+                } else {
+                    let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                    let xz = g.b.const_u8("x_zp", &[], &[0]);
+                    x_flat = g.b.op("DequantizeLinear", &[&xr, &xs, &xz], vec![]);
+                }
             }
         }
     }

@@ -3,7 +3,9 @@
 //! graph tests compare against. Slow and simple on purpose (f64 accumulation, no tricks).
 
 use crate::weights::{Weights, has_reasoner};
-use dynamind_firmware_config::model::{CONV_KERNEL, CONV_PADDING, ModelSpec, Weighting};
+use dynamind_firmware_config::model::{
+    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Weighting, keypoint_coord,
+};
 
 /// LayerNorm epsilon (CONTRACTS.md §2).
 pub const LN_EPS: f32 = 1e-5;
@@ -53,6 +55,28 @@ fn add_in_place(x: &mut [f32], y: &[f32]) {
     for (a, b) in x.iter_mut().zip(y) {
         *a += b;
     }
+}
+
+/// The spatial-softmax head (firmware-config `EncoderHead::SpatialSoftmax`): logits `[c, h, w]`
+/// → `[x_0, y_0, …, x_{c−1}, y_{c−1}, m_0, …, m_{c−1}]`.
+fn spatial_softmax(logits: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut xy = Vec::with_capacity(2 * c);
+    let mut peaks = Vec::with_capacity(c);
+    for plane in logits.chunks_exact(h * w) {
+        let m = plane.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        let (mut z, mut sx, mut sy) = (0f64, 0f64, 0f64);
+        for (p, &v) in plane.iter().enumerate() {
+            let e = (f64::from(v) - f64::from(m)).exp();
+            z += e;
+            sx += e * f64::from(keypoint_coord(p % w, w));
+            sy += e * f64::from(keypoint_coord(p / w, h));
+        }
+        xy.push((sx / z) as f32);
+        xy.push((sy / z) as f32);
+        peaks.push(m);
+    }
+    xy.extend(peaks);
+    xy
 }
 
 impl<'a> Reference<'a> {
@@ -137,7 +161,8 @@ impl<'a> Reference<'a> {
         (e, s)
     }
 
-    /// [`Reference::frame`] plus the largest activation after each conv layer (for calibration).
+    /// [`Reference::frame`] plus the largest activation after each conv layer (for calibration;
+    /// for a spatial-softmax head's last layer, which has no ReLU, the largest magnitude).
     pub fn frame_trace(&self, image: &[u8]) -> (Vec<f32>, f32, Vec<f32>) {
         let mut maxima = Vec::new();
         let (mut h, mut w) = (
@@ -149,6 +174,8 @@ impl<'a> Reference<'a> {
         assert_eq!(x.len(), c * h * w, "image size");
         let kk = CONV_KERNEL;
         let pad = CONV_PADDING as isize;
+        let layers = self.spec.conv_channels.len();
+        let keypoints = self.spec.encoder_head == EncoderHead::SpatialSoftmax;
         for (i, (&co, &s)) in self
             .spec
             .conv_channels
@@ -184,15 +211,23 @@ impl<'a> Reference<'a> {
                                 }
                             }
                         }
-                        y[(o * ho + oy) * wo + ox] = (acc as f32).max(0.0);
+                        y[(o * ho + oy) * wo + ox] = acc as f32;
                     }
                 }
             }
-            maxima.push(y.iter().cloned().fold(0.0, f32::max));
+            if keypoints && i + 1 == layers {
+                maxima.push(y.iter().fold(0.0, |m: f32, v| m.max(v.abs())));
+            } else {
+                y.iter_mut().for_each(|v| *v = v.max(0.0));
+                maxima.push(y.iter().cloned().fold(0.0, f32::max));
+            }
             x = y;
             c = co;
             h = ho;
             w = wo;
+        }
+        if keypoints {
+            x = spatial_softmax(&x, c, h, w);
         }
         let e = self.lin(&x, 1, "encoder.fc");
         let score = if self.spec.weighting == Weighting::Equal {
@@ -251,5 +286,30 @@ impl<'a> Reference<'a> {
         let pos = 2 * (n_f - 1) + 1;
         let y = self.ln(&s[pos * d..(pos + 1) * d], "actor.ln_f");
         self.lin(&y, 1, "actor.head")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::spatial_softmax;
+
+    #[test]
+    fn spatial_softmax_matches_a_hand_computed_case() {
+        // Channel 0, 1×2 logits [0, ln 3]: weights 1/4, 3/4 on the pixel centres x = −½, +½
+        // (y = 0 on a one-row grid) → x = −⅛ + ⅜ = ¼, peak ln 3.
+        // Channel 1, [5, 5]: even split → x = 0, peak 5.
+        let l3 = 3f32.ln();
+        let got = spatial_softmax(&[0.0, l3, 5.0, 5.0], 2, 1, 2);
+        let want = [0.25, 0.0, 0.0, 0.0, l3, 5.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+        }
+        // 2×2, all mass on the bottom-right pixel: (x, y) = (½, ½), the pixel's centre.
+        let got = spatial_softmax(&[-50.0, -50.0, -50.0, 50.0], 1, 2, 2);
+        assert!(
+            (got[0] - 0.5).abs() < 1e-6 && (got[1] - 0.5).abs() < 1e-6,
+            "{got:?}"
+        );
+        assert_eq!(got[2], 50.0);
     }
 }

@@ -96,7 +96,7 @@ pub fn expected_tensors(spec: &ModelSpec) -> Vec<(String, Vec<usize>)> {
         out.push((format!("encoder.convs.{i}.bias"), vec![c]));
         c_in = c;
     }
-    out.push(("encoder.fc.weight".into(), vec![spec.conv_flat_dim(), d]));
+    out.push(("encoder.fc.weight".into(), vec![spec.encoder_fc_in(), d]));
     out.push(("encoder.fc.bias".into(), vec![d]));
     out.push(("scorer.fc1.weight".into(), vec![d, hs]));
     out.push(("scorer.fc1.bias".into(), vec![hs]));

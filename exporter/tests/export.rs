@@ -6,7 +6,9 @@ use dynamind_exporter::fixture::{
 use dynamind_exporter::golden::{self, Value};
 use dynamind_exporter::weights::{GOLDEN_FILE, MODEL_FILE, SPEC_FILE};
 use dynamind_exporter::{CalibrationSource, ExportError, ExportOptions, check, export};
-use dynamind_firmware_config::model::{GraphRole, Manifest, ModelSpec, Precision, Variant};
+use dynamind_firmware_config::model::{
+    EncoderHead, GraphRole, Manifest, ModelSpec, Precision, Variant,
+};
 use sha2::{Digest, Sha256};
 use std::path::Path;
 
@@ -134,6 +136,39 @@ fn int8_bundle_passes_its_gate_uses_integer_ops_and_is_3x_smaller() {
         .find(|g| g.role == GraphRole::Act)
         .unwrap();
     assert!(act.parity.gripper_agreement.unwrap() >= 0.9);
+}
+
+#[test]
+fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        encoder_head: EncoderHead::SpatialSoftmax,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 5);
+    let b32 = tmp.path().join("b32");
+    export(&run, &b32, &opts(Precision::Fp32)).unwrap();
+    let m = check_bundle_against_golden(&run, &b32, 1e-4);
+    assert_eq!(m.spec.encoder_head, EncoderHead::SpatialSoftmax);
+    let frame =
+        String::from_utf8_lossy(&std::fs::read(b32.join("frame.onnx")).unwrap()).into_owned();
+    assert!(frame.contains("Softmax") && frame.contains("keypoint_grid"));
+    let b8 = tmp.path().join("b8");
+    export(&run, &b8, &opts(Precision::Int8)).unwrap();
+    let m = check_bundle_against_golden(&run, &b8, 0.25);
+    // The last conv has no ReLU: its u8 output is centred on zero point 128.
+    let frame = m
+        .graphs
+        .iter()
+        .find(|g| g.role == GraphRole::Frame)
+        .unwrap();
+    let last = format!("encoder.convs.{}.output", spec.conv_channels.len() - 1);
+    let q = frame
+        .quantisation
+        .iter()
+        .find(|q| q.tensor == last)
+        .unwrap();
+    assert_eq!(q.zero_point, vec![128]);
 }
 
 #[test]

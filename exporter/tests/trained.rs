@@ -154,6 +154,21 @@ fn tiny_trained_model_exports_fp32_and_int8_through_their_gates() {
 }
 
 #[test]
+fn reference_reproduces_the_trainers_spatial_softmax_golden() {
+    reference_matches_golden(&data("tiny-trained-keypoints"), usize::MAX);
+}
+
+#[test]
+fn tiny_spatial_softmax_model_exports_fp32_and_int8_through_their_gates() {
+    // The keypoint head's encoder fc is 48×32 instead of 1024×32: the f32 remainder weighs more.
+    exports_both_ways(
+        &data("tiny-trained-keypoints"),
+        CalibrationSource::Dataset(data("tiny-data")),
+        1.9,
+    );
+}
+
+#[test]
 fn reference_reproduces_the_trainers_demo_golden() {
     let Some(run) = demo_run() else { return };
     reference_matches_golden(&run, 4);

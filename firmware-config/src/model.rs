@@ -98,6 +98,28 @@ pub enum InstructionEncoder {
     HashV1,
 }
 
+/// What the image encoder's linear layer reads from the last conv layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderHead {
+    /// Every conv layer ReLU; the flattened `[C, h, w]` output (CHW order). Bundles and runs
+    /// written before this field existed have this head, so a spec without it means this.
+    #[default]
+    Flatten,
+    /// Spatial softmax (keypoints): the last conv layer has no ReLU; per channel `c` a softmax
+    /// over its `h·w` logits gives the expected position `(x_c, y_c)` on the pixel-centre grid
+    /// `x_j = (2j + 1)/w − 1`, `y_i = (2i + 1)/h − 1`, and `m_c` is the channel's largest logit
+    /// (is the feature there at all). The linear layer reads `[x_0, y_0, …, x_{C−1}, y_{C−1},
+    /// m_0, …, m_{C−1}]` (`3C` values).
+    SpatialSoftmax,
+}
+
+/// The spatial-softmax grid coordinate of pixel `index` along an axis of `n` pixels: its centre
+/// in `[-1, 1]`, `(2·index + 1)/n − 1` (`EncoderHead::SpatialSoftmax`).
+pub fn keypoint_coord(index: usize, n: usize) -> f32 {
+    (2 * index + 1) as f32 / n as f32 - 1.0
+}
+
 /// The architecture and window sizes of a trained model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -132,6 +154,9 @@ pub struct ModelSpec {
     pub conv_channels: heapless::Vec<u16, 8>,
     /// Stride of each conv layer.
     pub conv_strides: heapless::Vec<u8, 8>,
+    /// What the encoder's linear layer reads from the last conv layer.
+    #[serde(default)]
+    pub encoder_head: EncoderHead,
     /// Instruction encoder.
     pub instruction_encoder: InstructionEncoder,
 }
@@ -189,6 +214,7 @@ impl ModelSpec {
             scorer_hidden: 64,
             conv_channels,
             conv_strides,
+            encoder_head: EncoderHead::Flatten,
             instruction_encoder: InstructionEncoder::HashV1,
         }
     }
@@ -210,10 +236,23 @@ impl ModelSpec {
         (h, w)
     }
 
-    /// Length of the flattened conv output that the encoder's linear layer reads.
+    /// Length of the flattened conv output (`C·h·w`).
     pub fn conv_flat_dim(&self) -> usize {
         let (h, w) = self.conv_output_hw();
-        h * w * usize::from(*self.conv_channels.last().unwrap_or(&3))
+        h * w * self.last_conv_channels()
+    }
+
+    /// Output channels of the last conv layer.
+    pub fn last_conv_channels(&self) -> usize {
+        usize::from(*self.conv_channels.last().unwrap_or(&3))
+    }
+
+    /// Width of the vector the encoder's linear layer reads (see [`EncoderHead`]).
+    pub fn encoder_fc_in(&self) -> usize {
+        match self.encoder_head {
+            EncoderHead::Flatten => self.conv_flat_dim(),
+            EncoderHead::SpatialSoftmax => 3 * self.last_conv_channels(),
+        }
     }
 
     /// Check the spec is internally consistent.

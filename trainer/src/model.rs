@@ -7,7 +7,9 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use dynamind_firmware_config::model::{CONV_KERNEL, CONV_PADDING, ModelSpec, Variant};
+use dynamind_firmware_config::model::{
+    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Variant, keypoint_coord,
+};
 
 /// Value added to attention logits that a token may not see (CONTRACTS §2).
 pub const MASK_NEG: f32 = -1e9;
@@ -22,13 +24,29 @@ fn layer_norm(d: usize, device: &Device) -> LayerNorm {
     LayerNormConfig::new(d).with_epsilon(LN_EPS).init(device)
 }
 
-/// Φ_im: conv stack (kernel 4, padding 1, ReLU) then one linear layer to `D`.
+/// Φ_im: conv stack (kernel 4, padding 1, ReLU) then one linear layer to `D`, reading either the
+/// flattened last conv output or its spatial-softmax keypoints (`EncoderHead`).
 #[derive(Module, Debug)]
 pub struct Encoder {
     /// Conv layers, named `encoder.convs.{i}`.
     pub convs: Vec<Conv2d>,
-    /// Flattened conv output (CHW order) → `D`, no activation.
+    /// Head input (`ModelSpec::encoder_fc_in`) → `D`, no activation.
     pub fc: Linear,
+    #[module(skip)]
+    head: EncoderHead,
+}
+
+/// The spatial-softmax coordinate grid `[h·w, 2]`: row `i·w + j` is `(x_j, y_i)` with
+/// `x_j = (2j + 1)/w − 1`, `y_i = (2i + 1)/h − 1` (pixel centres in `[-1, 1]`).
+pub fn keypoint_grid(h: usize, w: usize) -> Vec<f32> {
+    let mut g = Vec::with_capacity(h * w * 2);
+    for i in 0..h {
+        for j in 0..w {
+            g.push(keypoint_coord(j, w));
+            g.push(keypoint_coord(i, h));
+        }
+    }
+    g
 }
 
 impl Encoder {
@@ -53,7 +71,8 @@ impl Encoder {
         }
         Encoder {
             convs,
-            fc: linear(spec.conv_flat_dim(), usize::from(spec.embed_dim), device),
+            fc: linear(spec.encoder_fc_in(), usize::from(spec.embed_dim), device),
+            head: spec.encoder_head,
         }
     }
 
@@ -61,11 +80,27 @@ impl Encoder {
     pub fn forward(&self, pixels: Tensor<4>) -> Tensor<2> {
         // Normalisation lives inside the model so the frame graph takes the camera's u8 image.
         let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
-        for conv in &self.convs {
-            x = relu(conv.forward(x));
+        let last = self.convs.len() - 1;
+        for (i, conv) in self.convs.iter().enumerate() {
+            x = conv.forward(x);
+            if i < last || self.head == EncoderHead::Flatten {
+                x = relu(x);
+            }
         }
         let [n, c, h, w] = x.dims();
-        self.fc.forward(x.reshape([n, c * h * w]))
+        match self.head {
+            EncoderHead::Flatten => self.fc.forward(x.reshape([n, c * h * w])),
+            EncoderHead::SpatialSoftmax => {
+                let logits = x.reshape([n * c, h * w]);
+                let peak = logits.clone().max_dim(1).reshape([n, c]);
+                let grid = Tensor::<2>::from_data(
+                    TensorData::new(keypoint_grid(h, w), [h * w, 2]),
+                    &logits.device(),
+                );
+                let xy = softmax(logits, 1).matmul(grid).reshape([n, 2 * c]);
+                self.fc.forward(Tensor::cat(vec![xy, peak], 1))
+            }
+        }
     }
 }
 

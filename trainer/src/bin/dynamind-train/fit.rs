@@ -3,7 +3,7 @@
 use anyhow::{Context, bail};
 use burn::tensor::Device;
 use clap::{Args, ValueEnum};
-use dynamind_firmware_config::model::{Variant, Weighting};
+use dynamind_firmware_config::model::{EncoderHead, Variant, Weighting};
 use dynamind_trainer::data::{Episode, embed_instruction, load_dataset};
 use dynamind_trainer::files::{
     CONFIG_FILE, GOLDEN_FILE, GoldenEpisode, MODEL_FILE, SPEC_FILE, load_model, save_model,
@@ -34,6 +34,12 @@ enum WeightingArg {
     Equal,
     Random,
     RandomFrame,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum HeadArg {
+    Flatten,
+    SpatialSoftmax,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -70,6 +76,15 @@ pub struct FitArgs {
     /// Frames per window C.
     #[arg(long)]
     window: Option<u16>,
+    /// What the image encoder's linear layer reads: the flattened conv output or keypoints.
+    #[arg(long, value_enum)]
+    encoder_head: Option<HeadArg>,
+    /// Output channels of the conv layers, comma-separated (with --conv-strides).
+    #[arg(long, value_delimiter = ',')]
+    conv_channels: Option<Vec<u16>>,
+    /// Stride of each conv layer, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    conv_strides: Option<Vec<u8>>,
     /// Segments per batch.
     #[arg(long)]
     batch: Option<usize>,
@@ -144,6 +159,20 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
         // Keep the reasoner's horizon at 64 frames and the segment at 32 frames (or one window).
         cfg.spec.max_windows = (64 / c.max(1)).clamp(1, 64);
         cfg.segment_frames = usize::from(c) * (32 / usize::from(c.max(1))).max(1);
+    }
+    if let Some(h) = a.encoder_head {
+        cfg.spec.encoder_head = match h {
+            HeadArg::Flatten => EncoderHead::Flatten,
+            HeadArg::SpatialSoftmax => EncoderHead::SpatialSoftmax,
+        };
+    }
+    if let Some(c) = &a.conv_channels {
+        cfg.spec.conv_channels = heapless::Vec::from_slice(c)
+            .map_err(|_| anyhow::anyhow!("--conv-channels: at most 8 layers"))?;
+    }
+    if let Some(s) = &a.conv_strides {
+        cfg.spec.conv_strides = heapless::Vec::from_slice(s)
+            .map_err(|_| anyhow::anyhow!("--conv-strides: at most 8 layers"))?;
     }
     if let Some(b) = a.batch {
         cfg.batch = b;
