@@ -30,6 +30,15 @@ pub struct Calibration {
     pub conv_max: Vec<f32>,
 }
 
+/// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
+const SOFTMAX_CLIP: f32 = 80.0;
+
+/// A LayerNorm's γ and β, moved into the linears that read it.
+struct Affine {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
 struct G<'a> {
     b: Builder,
     w: &'a Weights,
@@ -53,12 +62,17 @@ impl<'a> G<'a> {
         usize::from(self.spec.embed_dim)
     }
 
-    /// Quantise the linear weight `name.weight` ([din, dout]) to u8 per output column, record its
-    /// parameters for the manifest and add it to the graph; returns the node and the scales.
-    fn quantized_weight(&mut self, name: &str) -> (String, Vec<f32>) {
-        let wt = self.w.get(&format!("{name}.weight"));
-        let (din, dout) = (wt.shape[0], wt.shape[1]);
-        let (wq, scales) = quant::per_column_u8(&wt.data, din, dout);
+    /// Quantise a linear weight `data` ([din, dout], stored as `name.weight_quantized`) to u8 per
+    /// output column, record its parameters for the manifest and add it to the graph; returns the
+    /// node and the scales.
+    fn quantized_weight(
+        &mut self,
+        name: &str,
+        data: &[f32],
+        din: usize,
+        dout: usize,
+    ) -> (String, Vec<f32>) {
+        let (wq, scales) = quant::per_column_u8(data, din, dout);
         let wname = format!("{name}.weight_quantized");
         self.q.push(QuantParam {
             tensor: wname.clone(),
@@ -71,22 +85,46 @@ impl<'a> G<'a> {
 
     /// `x [n, din] · W + b` in the given form.
     fn linear(&mut self, x: &str, name: &str, form: LinearForm) -> String {
+        self.linear_after(x, name, form, None)
+    }
+
+    /// [`G::linear`] on the output of a [`G::layer_norm_folded`]: its affine moves into the
+    /// weights, `(x̂·γ + β)·W + b = x̂·(diag(γ)·W) + (β·W + b)` (exact up to rounding).
+    fn linear_after(
+        &mut self,
+        x: &str,
+        name: &str,
+        form: LinearForm,
+        affine: Option<&Affine>,
+    ) -> String {
         let wt = self.w.get(&format!("{name}.weight"));
         let bs = self.w.get(&format!("{name}.bias"));
         let (din, dout) = (wt.shape[0], wt.shape[1]);
-        let bias = self
-            .b
-            .weight_f32(&format!("{name}.bias"), &[dout], &bs.data);
+        let (wdata, bdata) = match affine {
+            None => (wt.data.clone(), bs.data.clone()),
+            Some(a) => {
+                let mut w = wt.data.clone();
+                let mut b = bs.data.clone();
+                for (r, row) in w.chunks_exact_mut(dout).enumerate() {
+                    for (o, v) in row.iter_mut().enumerate() {
+                        b[o] += a.beta[r] * *v;
+                        *v *= a.gamma[r];
+                    }
+                }
+                (w, b)
+            }
+        };
+        let bias = self.b.weight_f32(&format!("{name}.bias"), &[dout], &bdata);
         match form {
             LinearForm::Float => {
                 let w = self
                     .b
-                    .weight_f32(&format!("{name}.weight"), &[din, dout], &wt.data);
+                    .weight_f32(&format!("{name}.weight"), &[din, dout], &wdata);
                 let y = self.b.op("MatMul", &[x, &w], vec![]);
                 self.b.op("Add", &[&y, &bias], vec![])
             }
             LinearForm::WeightOnly => {
-                let (w, scales) = self.quantized_weight(name);
+                let (w, scales) = self.quantized_weight(name, &wdata, din, dout);
                 let s = self.b.const_f32("w_scale", &[dout], &scales);
                 let z = self
                     .b
@@ -104,7 +142,7 @@ impl<'a> G<'a> {
                 // common zero point 128 and per-column scales, so MatMulInteger sees u8×u8 with
                 // scalar zero points (tract's integer einsum) and the per-column scale is a plain
                 // f32 multiply afterwards.
-                let (w, scales) = self.quantized_weight(name);
+                let (w, scales) = self.quantized_weight(name, &wdata, din, dout);
                 let wzp = self.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
                 let dq = self.b.op_multi("DynamicQuantizeLinear", &[x], 3);
                 let acc = self
@@ -171,6 +209,45 @@ impl<'a> G<'a> {
         )
     }
 
+    /// A LayerNorm whose output feeds only linears: emitted with γ = 1 and no β (tract then runs
+    /// the statistics alone, without a separate per-element affine pass: 15–18 % of the reason
+    /// and act graphs, docs/benchmarks.md); its affine goes into each linear through
+    /// [`G::linear_after`].
+    fn layer_norm_folded(&mut self, x: &str, name: &str) -> (String, Affine) {
+        let d = self.d();
+        let ones = self.b.const_f32("ln_ones", &[d], &vec![1.0; d]);
+        let y = self.b.op(
+            "LayerNormalization",
+            &[x, &ones],
+            vec![
+                ("axis", Attr::Int(-1)),
+                ("epsilon", Attr::Float(crate::reference::LN_EPS)),
+            ],
+        );
+        let affine = Affine {
+            gamma: self.w.get(&format!("{name}.gamma")).data.clone(),
+            beta: self.w.get(&format!("{name}.beta")).data.clone(),
+        };
+        (y, affine)
+    }
+
+    /// `softmax(s)` over the last axis as `e / Σe` with `e = exp(clip(s, −80, 80))`: no row
+    /// maximum (tract 0.23.10's `ReduceMax` over rows of 17 is most of its `Softmax`,
+    /// docs/benchmarks.md item 4). Equal to the softmax wherever the row's largest score is in
+    /// [−80, 80] — masked −1e9 entries weigh e⁻⁸⁰ ≈ 2e-35 of an entry at 0 — and never NaN or
+    /// inf: e⁸⁰ · 17 entries stays far below f32's maximum.
+    fn softmax_clipped(&mut self, s: &str) -> String {
+        let lo = self.b.const_f32("softmax_lo", &[], &[-SOFTMAX_CLIP]);
+        let hi = self.b.const_f32("softmax_hi", &[], &[SOFTMAX_CLIP]);
+        let c = self.b.op("Clip", &[s, &lo, &hi], vec![]);
+        let e = self.b.op("Exp", &[&c], vec![]);
+        let axes = self.b.const_i64("softmax_axes", &[-1]);
+        let z = self
+            .b
+            .op("ReduceSum", &[&e, &axes], vec![("keepdims", Attr::Int(1))]);
+        self.b.op("Div", &[&e, &z], vec![])
+    }
+
     /// One pre-norm block over `x [n, D]` with one memory token `mem [1, D]`.
     fn block(&mut self, x: &str, n: usize, prefix: &str, mem: &str) -> String {
         let d = self.d();
@@ -178,10 +255,10 @@ impl<'a> G<'a> {
         let dh = d / h;
         let (n_i, h_i, dh_i, d_i) = (n as i64, h as i64, dh as i64, d as i64);
         let af = self.forms.attention;
-        let y = self.layer_norm(x, &format!("{prefix}.ln1"));
-        let q = self.linear(&y, &format!("{prefix}.self_attn.q"), af);
-        let k = self.linear(&y, &format!("{prefix}.self_attn.k"), af);
-        let v = self.linear(&y, &format!("{prefix}.self_attn.v"), af);
+        let (y, ln1) = self.layer_norm_folded(x, &format!("{prefix}.ln1"));
+        let q = self.linear_after(&y, &format!("{prefix}.self_attn.q"), af, Some(&ln1));
+        let k = self.linear_after(&y, &format!("{prefix}.self_attn.k"), af, Some(&ln1));
+        let v = self.linear_after(&y, &format!("{prefix}.self_attn.v"), af, Some(&ln1));
         let q = self.b.reshape(&q, &[n_i, h_i, dh_i]);
         let q = self.b.op(
             "Transpose",
@@ -214,7 +291,7 @@ impl<'a> G<'a> {
         }
         let m = self.b.const_f32("causal", &[n, n], &causal);
         let s = self.b.op("Add", &[&s, &m], vec![]);
-        let p = self.b.op("Softmax", &[&s], vec![("axis", Attr::Int(-1))]);
+        let p = self.softmax_clipped(&s);
         let c = self.b.op("MatMul", &[&p, &v], vec![]);
         let c = self.b.op(
             "Transpose",
@@ -230,8 +307,8 @@ impl<'a> G<'a> {
         let mo = self.linear(&mv, &format!("{prefix}.cross_attn.o"), af);
         let x = self.b.op("Add", &[&x, &mo], vec![]);
         let ff = self.forms.feed_forward;
-        let y = self.layer_norm(&x, &format!("{prefix}.ln3"));
-        let f = self.linear(&y, &format!("{prefix}.ff1"), ff);
+        let (y, ln3) = self.layer_norm_folded(&x, &format!("{prefix}.ln3"));
+        let f = self.linear_after(&y, &format!("{prefix}.ff1"), ff, Some(&ln3));
         let f = self.b.op("Relu", &[&f], vec![]);
         let f = self.linear(&f, &format!("{prefix}.ff2"), ff);
         self.b.op("Add", &[&x, &f], vec![])
@@ -399,7 +476,8 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let e = match fc_input_scale {
         // Static int8: the conv stack already produced u8 with a known scale (zero point 0).
         Some(a_scale) => {
-            let (wn, scales) = g.quantized_weight("encoder.fc");
+            let fc = w.get("encoder.fc.weight");
+            let (wn, scales) = g.quantized_weight("encoder.fc", &fc.data, fc.shape[0], fc.shape[1]);
             let dout = scales.len();
             let bias =
                 g.b.weight_f32("encoder.fc.bias", &[dout], &w.get("encoder.fc.bias").data);
@@ -458,8 +536,8 @@ pub fn reason(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
         g.b.op("Concat", &[&mask, &zero], vec![("axis", Attr::Int(1))]);
     let sel = g.b.op("Sub", &[&a, &bb], vec![]);
     let last = g.b.op("MatMul", &[&sel, &x], vec![]);
-    let y = g.layer_norm(&last, "reasoner.ln_f");
-    let y = g.linear(&y, "reasoner.head", pf);
+    let (y, ln_f) = g.layer_norm_folded(&last, "reasoner.ln_f");
+    let y = g.linear_after(&y, "reasoner.head", pf, Some(&ln_f));
     g.b.op_to("Identity", &[&y], &outputs[0].name, vec![]);
     g.b.output(&outputs[0]);
     g.finish(GraphRole::Reason)
@@ -511,8 +589,8 @@ pub fn act(spec: &ModelSpec, w: &Weights, forms: Forms) -> Built {
     let sc = g.b.const_f32("scatter", &[l, 2 * l + 1], &scatter);
     let sel = g.b.op("MatMul", &[&sel, &sc], vec![]);
     let tok = g.b.op("MatMul", &[&sel, &s], vec![]);
-    let y = g.layer_norm(&tok, "actor.ln_f");
-    let y = g.linear(&y, "actor.head", forms.action_io);
+    let (y, ln_f) = g.layer_norm_folded(&tok, "actor.ln_f");
+    let y = g.linear_after(&y, "actor.head", forms.action_io, Some(&ln_f));
     g.b.op_to("Identity", &[&y], &outputs[0].name, vec![]);
     g.b.output(&outputs[0]);
     g.finish(GraphRole::Act)

@@ -83,6 +83,21 @@ fn fp32_bundle_matches_reference_golden_within_1e4() {
     assert_eq!(m.spec, spec);
     assert_eq!(m.source, "tiny");
     assert!(m.graphs.iter().all(|g| g.quantisation.is_empty()));
+    // The transformer graphs use the forms tract runs fast (docs/benchmarks.md items 4, 5): no
+    // Softmax node (clipped exp / sum), and LayerNorm affines folded into the linears, except
+    // `actor.ln_in`, whose output also feeds the residual stream.
+    for (file, betas) in [
+        ("reason.onnx", vec![]),
+        ("act.onnx", vec!["actor.ln_in.beta"]),
+    ] {
+        let text = String::from_utf8_lossy(&std::fs::read(out.join(file)).unwrap()).into_owned();
+        assert!(!text.contains("Softmax") && text.contains("Clip"), "{file}");
+        let found: Vec<&str> = text
+            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '_'))
+            .filter(|w| w.ends_with(".beta"))
+            .collect();
+        assert_eq!(found, betas, "{file}");
+    }
     // The golden's actions are not all identical: the graphs really depend on their inputs.
     let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
     let acts = &g.cases[&GraphRole::Act];
