@@ -162,6 +162,11 @@ fn profile(
                 us,
                 100.0 * us / total
             );
+            // What tract chose for the node (for OptMatMul: the kernel and its packing).
+            let node = plan.model().node_by_name(&name)?;
+            for line in node.op().info()?.iter().take(3) {
+                println!("        {line}");
+            }
         }
     }
     Ok(())
