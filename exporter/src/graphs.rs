@@ -9,7 +9,7 @@ use crate::quant::{self, ConvForm, Forms, LinearForm};
 use crate::weights::Weights;
 use dynamind_firmware_config::model::{
     CONV_KERNEL, CONV_PADDING, EncoderHead, GraphRole, ModelSpec, QuantParam, Weighting,
-    keypoint_coord,
+    keypoint_grid,
 };
 
 /// A built graph: the ONNX bytes, its parameter count and its quantisation parameters.
@@ -100,20 +100,15 @@ impl<'a> G<'a> {
         let wt = self.w.get(&format!("{name}.weight"));
         let bs = self.w.get(&format!("{name}.bias"));
         let (din, dout) = (wt.shape[0], wt.shape[1]);
-        let (wdata, bdata) = match affine {
-            None => (wt.data.clone(), bs.data.clone()),
-            Some(a) => {
-                let mut w = wt.data.clone();
-                let mut b = bs.data.clone();
-                for (r, row) in w.chunks_exact_mut(dout).enumerate() {
-                    for (o, v) in row.iter_mut().enumerate() {
-                        b[o] += a.beta[r] * *v;
-                        *v *= a.gamma[r];
-                    }
+        let (mut wdata, mut bdata) = (wt.data.clone(), bs.data.clone());
+        if let Some(a) = affine {
+            for (r, row) in wdata.chunks_exact_mut(dout).enumerate() {
+                for (o, v) in row.iter_mut().enumerate() {
+                    bdata[o] += a.beta[r] * *v;
+                    *v *= a.gamma[r];
                 }
-                (w, b)
             }
-        };
+        }
         let bias = self.b.weight_f32(&format!("{name}.bias"), &[dout], &bdata);
         match form {
             LinearForm::Float => {
@@ -167,13 +162,7 @@ impl<'a> G<'a> {
         let p = self
             .b
             .op("Softmax", &[&planes], vec![("axis", Attr::Int(-1))]);
-        let mut grid = Vec::with_capacity(h * w * 2);
-        for i in 0..h {
-            for j in 0..w {
-                grid.push(keypoint_coord(j, w));
-                grid.push(keypoint_coord(i, h));
-            }
-        }
+        let grid: Vec<f32> = keypoint_grid(h, w).flatten().collect();
         let grid = self.b.const_f32("keypoint_grid", &[h * w, 2], &grid);
         let xy = self.b.op("MatMul", &[&p, &grid], vec![]);
         let xy = self.b.reshape(&xy, &[1, 2 * c as i64]);

@@ -4,7 +4,7 @@
 
 use crate::weights::{Weights, has_reasoner};
 use dynamind_firmware_config::model::{
-    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Weighting, keypoint_coord,
+    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Weighting, keypoint_grid,
 };
 
 /// LayerNorm epsilon (CONTRACTS.md §2).
@@ -65,11 +65,11 @@ fn spatial_softmax(logits: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
     for plane in logits.chunks_exact(h * w) {
         let m = plane.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
         let (mut z, mut sx, mut sy) = (0f64, 0f64, 0f64);
-        for (p, &v) in plane.iter().enumerate() {
+        for (&v, [gx, gy]) in plane.iter().zip(keypoint_grid(h, w)) {
             let e = (f64::from(v) - f64::from(m)).exp();
             z += e;
-            sx += e * f64::from(keypoint_coord(p % w, w));
-            sy += e * f64::from(keypoint_coord(p / w, h));
+            sx += e * f64::from(gx);
+            sy += e * f64::from(gy);
         }
         xy.push((sx / z) as f32);
         xy.push((sy / z) as f32);

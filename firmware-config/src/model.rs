@@ -114,10 +114,11 @@ pub enum EncoderHead {
     SpatialSoftmax,
 }
 
-/// The spatial-softmax grid coordinate of pixel `index` along an axis of `n` pixels: its centre
-/// in `[-1, 1]`, `(2·index + 1)/n − 1` (`EncoderHead::SpatialSoftmax`).
-pub fn keypoint_coord(index: usize, n: usize) -> f32 {
-    (2 * index + 1) as f32 / n as f32 - 1.0
+/// The spatial-softmax grid of an `h × w` plane (`EncoderHead::SpatialSoftmax`), row-major: pixel
+/// `(i, j)` gives its centre `[x_j, y_i]` in `[-1, 1]`, `x_j = (2j + 1)/w − 1`, `y_i = (2i + 1)/h − 1`.
+pub fn keypoint_grid(h: usize, w: usize) -> impl Iterator<Item = [f32; 2]> {
+    let coord = |index: usize, n: usize| (2 * index + 1) as f32 / n as f32 - 1.0;
+    (0..h).flat_map(move |i| (0..w).map(move |j| [coord(j, w), coord(i, h)]))
 }
 
 /// The architecture and window sizes of a trained model.

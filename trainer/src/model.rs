@@ -8,7 +8,7 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig, Pa
 use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use dynamind_firmware_config::model::{
-    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Variant, keypoint_coord,
+    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Variant, keypoint_grid,
 };
 
 /// Value added to attention logits that a token may not see (CONTRACTS §2).
@@ -34,19 +34,6 @@ pub struct Encoder {
     pub fc: Linear,
     #[module(skip)]
     head: EncoderHead,
-}
-
-/// The spatial-softmax coordinate grid `[h·w, 2]`: row `i·w + j` is `(x_j, y_i)` with
-/// `x_j = (2j + 1)/w − 1`, `y_i = (2i + 1)/h − 1` (pixel centres in `[-1, 1]`).
-pub fn keypoint_grid(h: usize, w: usize) -> Vec<f32> {
-    let mut g = Vec::with_capacity(h * w * 2);
-    for i in 0..h {
-        for j in 0..w {
-            g.push(keypoint_coord(j, w));
-            g.push(keypoint_coord(i, h));
-        }
-    }
-    g
 }
 
 impl Encoder {
@@ -94,7 +81,10 @@ impl Encoder {
                 let logits = x.reshape([n * c, h * w]);
                 let peak = logits.clone().max_dim(1).reshape([n, c]);
                 let grid = Tensor::<2>::from_data(
-                    TensorData::new(keypoint_grid(h, w), [h * w, 2]),
+                    TensorData::new(
+                        keypoint_grid(h, w).flatten().collect::<Vec<f32>>(),
+                        [h * w, 2],
+                    ),
                     &logits.device(),
                 );
                 let xy = softmax(logits, 1).matmul(grid).reshape([n, 2 * c]);
