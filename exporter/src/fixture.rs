@@ -9,7 +9,7 @@ use crate::weights::{
     Arr, GOLDEN_FILE, MODEL_FILE, SPEC_FILE, Weights, expected_tensors, has_reasoner,
 };
 use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{FUSION_EPS, GraphRole, ModelSpec, Variant};
+use dynamind_firmware_config::model::{FUSION_EPS, GraphRole, ModelSpec, Variant, joint_command};
 use safetensors::{Dtype, tensor::TensorView};
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::Path;
@@ -171,6 +171,9 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
         let mut dyns: VecDeque<Vec<f32>> = VecDeque::new();
         let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
         let mut goal = vec![0f32; d];
+        // Where the arm "stands" at tick 0: the commands of step 5 start here.
+        let start: Vec<f32> = (0..a - 1).map(|j| 0.1 * (j as f32 + 1.0)).collect();
+        let mut last = start.clone();
         let mut col: BTreeMap<&str, (Vec<f32>, usize)> = BTreeMap::new();
         let mut images = Vec::with_capacity(t_n * 3 * h * wd);
         let mut push = |name: &'static str, v: &[f32]| {
@@ -242,10 +245,18 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
             push("act.actions", &ac);
             push("act.mask", &m);
             push("act.action", &action);
-            let mut fed = action.clone();
+            let mut fed = vec![0f32; a];
+            joint_command(&action, &last, spec.action_horizon, &mut fed[..a - 1]);
+            last.copy_from_slice(&fed[..a - 1]);
             fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
             *acts.back_mut().expect("just pushed") = fed;
         }
+        out.push((
+            format!("ep{e}.start_joints"),
+            Dtype::F32,
+            vec![a - 1],
+            f32_bytes(&start),
+        ));
         out.push((
             key(e, GraphRole::Frame, "image"),
             Dtype::U8,
@@ -293,6 +304,7 @@ pub fn tiny_spec() -> ModelSpec {
         conv_channels: heapless::Vec::from_slice(&[8, 16]).expect("2 ≤ 8"),
         conv_strides: heapless::Vec::from_slice(&[2, 2]).expect("2 ≤ 8"),
         encoder_head: dynamind_firmware_config::model::EncoderHead::Flatten,
+        action_horizon: 1,
         instruction_encoder: InstructionEncoder::HashV1,
     }
 }

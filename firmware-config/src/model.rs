@@ -26,8 +26,13 @@
 //!    learned timestep embedding per slot, LayerNorm and a causal mask; `action [1, A]` is the
 //!    head's output at the newest frame token.
 //! 5. The action is `A = joints + 1` values: joint position targets in radians (absolute), then the
-//!    gripper logit (`> 0` = close). The action fed back into the ring has the gripper as 1.0
-//!    (closed) or 0.0 (open) — the decision, not the logit.
+//!    gripper logit (`> 0` = close). The joint targets aim `H = action_horizon` ticks ahead: the
+//!    tick's joint command is `c_t = c_{t−1} + (a_t − c_{t−1}) / H` ([`joint_command`]), with
+//!    `c_{−1}` the measured joint positions at the episode's start; `H = 1` gives `c_t = a_t`.
+//!    (Trained on the demonstrations' command `H − 1` ticks ahead, a policy moving at the expert's
+//!    speed predicts `a_t = c_{t−1} + H·v`, so `c_t` steps by `v`; near a goal it slows down.)
+//!    What is fed back into the ring is the command — `c_t`, and the gripper as 1.0 (closed) or
+//!    0.0 (open), the decision, not the logit.
 //!
 //! Episode start resets the rings and sums. Every graph has fixed shapes (`[1, …]`).
 
@@ -158,6 +163,11 @@ pub struct ModelSpec {
     /// What the encoder's linear layer reads from the last conv layer.
     #[serde(default)]
     pub encoder_head: EncoderHead,
+    /// Ticks ahead the act graph's joint outputs aim `H` (step 5 of the module docs): 1 means the
+    /// outputs are this tick's joint targets, the meaning of every spec written before the field
+    /// existed.
+    #[serde(default = "one_tick")]
+    pub action_horizon: u8,
     /// Instruction encoder.
     pub instruction_encoder: InstructionEncoder,
 }
@@ -182,6 +192,21 @@ impl core::fmt::Display for SpecError {
 }
 
 impl core::error::Error for SpecError {}
+
+fn one_tick() -> u8 {
+    1
+}
+
+/// The joint command of a tick (step 5 of the module docs): `c = last + (a − last) / H` per joint,
+/// where `a` is the act graph's joint output, `last` the joint command before it (at an episode's
+/// first tick, the measured joint positions) and `H` the spec's `action_horizon`. With `H = 1` this
+/// is `a` itself. `out`, `action` and `last` have at least `joints` values.
+pub fn joint_command(action: &[f32], last: &[f32], horizon: u8, out: &mut [f32]) {
+    let h = f32::from(horizon.max(1));
+    for ((o, &a), &l) in out.iter_mut().zip(action).zip(last) {
+        *o = if horizon <= 1 { a } else { l + (a - l) / h };
+    }
+}
 
 /// Conv kernel size of the image encoder.
 pub const CONV_KERNEL: usize = 4;
@@ -216,6 +241,7 @@ impl ModelSpec {
             conv_channels,
             conv_strides,
             encoder_head: EncoderHead::Flatten,
+            action_horizon: 1,
             instruction_encoder: InstructionEncoder::HashV1,
         }
     }
@@ -302,6 +328,9 @@ impl ModelSpec {
         let (h, w) = self.conv_output_hw();
         if h == 0 || w == 0 {
             return e("conv_strides", "a stack that leaves at least 1x1 pixels");
+        }
+        if self.action_horizon == 0 || self.action_horizon > 64 {
+            return e("action_horizon", "1 to 64");
         }
         Ok(())
     }
@@ -571,6 +600,33 @@ pub(crate) mod tests {
         let mut s = spec();
         let _ = s.conv_strides.pop();
         assert_eq!(s.validate().unwrap_err().field, "conv_strides");
+    }
+
+    #[test]
+    fn joint_command_steps_one_h_th_of_the_way() {
+        let mut out = [0.0; 2];
+        joint_command(&[1.0, -2.0, 9.0], &[0.2, 0.0], 4, &mut out);
+        assert_eq!(
+            out,
+            [0.2 + 0.8 / 4.0, -0.5],
+            "gripper (third value) untouched"
+        );
+        joint_command(&[1.0, -2.0], &[0.2, 0.0], 1, &mut out);
+        assert_eq!(out, [1.0, -2.0], "H = 1: the output itself");
+        let mut s = spec();
+        s.action_horizon = 0;
+        assert_eq!(s.validate().unwrap_err().field, "action_horizon");
+    }
+
+    #[cfg(feature = "std")]
+    #[test]
+    fn a_spec_written_before_the_newer_fields_keeps_its_meaning() {
+        let mut v = serde_json::to_value(spec()).unwrap();
+        let o = v.as_object_mut().unwrap();
+        assert!(o.remove("encoder_head").is_some() && o.remove("action_horizon").is_some());
+        let old: ModelSpec = serde_json::from_value(v).unwrap();
+        assert_eq!(old.encoder_head, EncoderHead::Flatten);
+        assert_eq!(old.action_horizon, 1);
     }
 
     #[test]

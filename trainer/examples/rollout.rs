@@ -1,5 +1,5 @@
 //! Diagnose closed-loop behaviour: roll a trained run out on a few eval worlds of one family and
-//! print, per tick, the policy's joint targets and gripper, the measured joints, and the
+//! print, per tick, the policy's joint commands and gripper logit, the measured joints, and the
 //! end-effector distance to the target block.
 //!
 //! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
@@ -11,7 +11,7 @@ use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::files::{load_model, read_spec};
-use dynamind_trainer::infer::{Stepper, to_command};
+use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -33,7 +33,8 @@ fn main() -> anyhow::Result<()> {
         let p = rng.below(HELD_OUT_FROM);
         let q = embed_instruction(&task.instruction(p), usize::from(spec.embed_dim));
         let mut env = Env::new(&cfg, &task, s, Camera::new(64, 64));
-        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &dev, 0);
+        let start = env.world().joint_positions().to_vec();
+        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let mut img = vec![0u8; px];
         let mut e0: Vec<f32> = Vec::new();
         // Closest approach to the target block and to any other block: tells "went to the wrong
@@ -65,7 +66,7 @@ fn main() -> anyhow::Result<()> {
                 println!(
                     "t {:3} act [{}] grip {:+.2} q [{}] ee-block {:.3} m carried {:?} w {:.2} cos(e_t,e_0) {:.3}",
                     env.steps(),
-                    rec.action[..3]
+                    rec.command[..3]
                         .iter()
                         .map(|v| format!("{v:+.3}"))
                         .collect::<Vec<_>>()
@@ -82,7 +83,7 @@ fn main() -> anyhow::Result<()> {
                     cos0,
                 );
             }
-            env.step(&to_command(&rec.action))?;
+            env.step(&rec.command)?;
         }
         println!(
             "success {} after {} ticks; closest approach: target block {min_target:.3} m, other blocks {min_other:.3} m",

@@ -16,6 +16,8 @@ pub struct Episode {
     pub frames: Vec<u8>,
     /// f32 `[T, A]`: joint targets (rad) then gripper (1.0 / 0.0).
     pub actions: Vec<f32>,
+    /// Measured joint positions (rad) at the first tick: where the joint commands start from.
+    pub start_joints: Vec<f32>,
     /// Ticks `T`.
     pub steps: usize,
     /// The instruction text.
@@ -91,7 +93,15 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
         if ep.actions.iter().any(|v| !v.is_finite()) {
             return Err(mismatch("actions contain NaN or Inf".into()));
         }
+        let j = a - 1;
+        if ep.joint_positions.len() != t * j || ep.joint_positions.iter().any(|v| !v.is_finite()) {
+            return Err(mismatch(format!(
+                "joint positions must be {t}×{j} finite values, found {}",
+                ep.joint_positions.len()
+            )));
+        }
         out.push(Episode {
+            start_joints: ep.joint_positions[..j].to_vec(),
             frames: ep.frames,
             actions: ep.actions,
             steps: t,
@@ -124,8 +134,11 @@ pub struct Batch {
     pub t: usize,
     /// Pixels as f32 0..=255, `[B·T, 3, H, W]`.
     pub pixels: Vec<f32>,
-    /// Actions `[B, T, A]`.
+    /// Actions `[B, T, A]` (what the action ring holds).
     pub actions: Vec<f32>,
+    /// Act-graph targets `[B, T, A]`: the joint command `H − 1` ticks later (clamped to the
+    /// episode's last tick; `H = action_horizon`), the gripper of the tick itself.
+    pub targets: Vec<f32>,
     /// Instruction embeddings `[B, D]`.
     pub q: Vec<f32>,
     /// Valid (not padded) ticks `[B, T]`.
@@ -148,11 +161,13 @@ pub fn sample_batch(
     let a = spec.action_dim();
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let d = usize::from(spec.embed_dim);
+    let horizon = usize::from(spec.action_horizon.max(1));
     let mut batch = Batch {
         b,
         t,
         pixels: Vec::with_capacity(b * t * px),
         actions: Vec::with_capacity(b * t * a),
+        targets: Vec::with_capacity(b * t * a),
         q: Vec::with_capacity(b * d),
         valid: Vec::with_capacity(b * t),
         at_start: Vec::with_capacity(b),
@@ -178,6 +193,11 @@ pub fn sample_batch(
             batch
                 .actions
                 .extend_from_slice(&ep.actions[i * a..(i + 1) * a]);
+            let ahead = (i + horizon - 1).min(ep.steps - 1);
+            batch
+                .targets
+                .extend_from_slice(&ep.actions[ahead * a..ahead * a + a - 1]);
+            batch.targets.push(ep.actions[i * a + a - 1]);
         }
         batch.q.extend_from_slice(&qs[ei]);
         batch.at_start.push(start == 0);
@@ -224,9 +244,16 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 }
                 act[a - 1] = if 2 * k >= steps { 1.0 } else { 0.0 };
             }
+            // The square starts at (x0, y0); the "joints" are its coordinates.
+            let mut start_joints = vec![0.0; a - 1];
+            start_joints[0] = x0;
+            if a > 2 {
+                start_joints[1] = y0;
+            }
             Episode {
                 frames,
                 actions,
+                start_joints,
                 steps,
                 instruction: if right {
                     "reach the right zone"
@@ -238,4 +265,47 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::tiny_spec;
+
+    #[test]
+    fn targets_aim_h_minus_1_ticks_ahead_with_the_gripper_of_the_tick() {
+        let spec = ModelSpec {
+            action_horizon: 3,
+            ..tiny_spec()
+        };
+        let eps = synthetic_episodes(&spec, 1, 6, 1);
+        let ep = &eps[0];
+        let a = spec.action_dim();
+        let qs = vec![vec![0.0; usize::from(spec.embed_dim)]];
+        let mut rng = Rng::new(0);
+        // start_prob 1: the segment starts at tick 0 and runs 2 ticks past the episode's end.
+        let b = sample_batch(&eps, &qs, &spec, 1, 8, 1.0, &mut rng);
+        for tau in 0..8 {
+            let i = tau.min(5);
+            let ahead = (i + 2).min(5);
+            let got = &b.targets[tau * a..(tau + 1) * a];
+            assert_eq!(
+                &got[..a - 1],
+                &ep.actions[ahead * a..ahead * a + a - 1],
+                "tick {tau}"
+            );
+            assert_eq!(
+                got[a - 1],
+                ep.actions[i * a + a - 1],
+                "gripper at tick {tau}"
+            );
+            assert_eq!(
+                &b.actions[tau * a..(tau + 1) * a],
+                &ep.actions[i * a..(i + 1) * a]
+            );
+        }
+        // H = 1: the target is the tick's own action.
+        let b1 = sample_batch(&eps, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
+        assert_eq!(b1.targets, b1.actions);
+    }
 }

@@ -3,7 +3,7 @@
 //! success and subtask counts are tallied per task family.
 
 use crate::data::embed_instruction;
-use crate::infer::{Stepper, to_command};
+use crate::infer::Stepper;
 use crate::model::DynaMind;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::ModelSpec;
@@ -104,7 +104,11 @@ pub fn evaluate(
             subtasks_total += task.subtasks.len();
             envs.push(Env::new(&cfg, &task, s, camera));
         }
-        let mut stepper = Stepper::new(model, spec, &qs, device, seed ^ fi);
+        let starts: Vec<Vec<f32>> = envs
+            .iter()
+            .map(|e| e.world().joint_positions().to_vec())
+            .collect();
+        let mut stepper = Stepper::new(model, spec, &qs, &starts, device, seed ^ fi);
         let mut images = vec![0u8; episodes * px];
         let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
         for tick in 0..max {
@@ -120,8 +124,7 @@ pub fn evaluate(
             let recs = stepper.step(&images);
             for (env, rec) in envs.iter_mut().zip(&recs) {
                 if !env.done() {
-                    env.step(&to_command(&rec.action))
-                        .map_err(|e| e.to_string())?;
+                    env.step(&rec.command).map_err(|e| e.to_string())?;
                 }
             }
             progress(fam.name(), tick, max);
@@ -172,6 +175,7 @@ pub fn markdown(r: &EvalReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::infer::to_command;
     use crate::model::{default_spec, tiny_spec};
 
     #[test]

@@ -95,6 +95,9 @@ pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<(), Fil
 pub struct GoldenEpisode {
     /// The instruction text.
     pub instruction: String,
+    /// Measured joint positions at the first tick (where the commands step from, model docs
+    /// step 5).
+    pub start_joints: Vec<f32>,
     /// One record per tick.
     pub ticks: Vec<TickRecord>,
 }
@@ -153,6 +156,9 @@ pub fn write_golden(
         );
         push("act.mask", Dtype::F32, vec![t, l], cat(&|r| &r.mask));
         push("act.action", Dtype::F32, vec![t, a], cat(&|r| &r.action));
+        let mut start = Vec::new();
+        f32s(&mut start, &ep.start_joints);
+        push("start_joints", Dtype::F32, vec![a - 1], start);
         if spec.variant == Variant::Dynamind {
             let calls: Vec<_> = ep.ticks.iter().filter_map(|r| r.reason.as_ref()).collect();
             let r = calls.len();

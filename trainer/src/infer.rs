@@ -9,7 +9,7 @@ use crate::losses::{host, tensor};
 use crate::model::{DynaMind, pick_per_row};
 use crate::rng::Rng;
 use burn::tensor::Device;
-use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting};
+use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting, joint_command};
 use std::collections::VecDeque;
 
 /// What one reason call saw and produced (for the golden file).
@@ -44,6 +44,9 @@ pub struct TickRecord {
     pub mask: Vec<f32>,
     /// `action [A]` (gripper as the logit).
     pub action: Vec<f32>,
+    /// The command this tick sends and feeds back into the action ring: the joint command of
+    /// `action` ([`joint_command`]) and the gripper as 1.0 (close) / 0.0 (open).
+    pub command: Vec<f32>,
     /// The reason call made at this tick, if any.
     pub reason: Option<ReasonRecord>,
 }
@@ -59,6 +62,8 @@ struct Row {
     sum_w: f32,
     n: usize,
     goal: Vec<f32>,
+    /// The joint command before this tick (the measured start positions before the first).
+    last: Vec<f32>,
     t: usize,
     /// For `random_frame`: which frame of the current window counts.
     pick: usize,
@@ -74,20 +79,24 @@ pub struct Stepper<'m> {
 }
 
 impl<'m> Stepper<'m> {
-    /// Start `instructions.len()` episodes (rings empty). `seed` drives the random weightings.
+    /// Start `instructions.len()` episodes (rings empty) from the measured joint positions
+    /// `starts` (one `[joints]` row per episode). `seed` drives the random weightings.
     pub fn new(
         model: &'m DynaMind,
         spec: &ModelSpec,
         instructions: &[Vec<f32>],
+        starts: &[Vec<f32>],
         device: &Device,
         seed: u64,
     ) -> Self {
+        assert_eq!(instructions.len(), starts.len(), "one start per episode");
         let d = usize::from(spec.embed_dim);
         let mut rng = Rng::new(seed);
         let c = usize::from(spec.window);
         let rows = instructions
             .iter()
-            .map(|q| Row {
+            .zip(starts)
+            .map(|(q, start)| Row {
                 q: q.clone(),
                 frames: VecDeque::new(),
                 actions: VecDeque::new(),
@@ -96,6 +105,7 @@ impl<'m> Stepper<'m> {
                 sum_w: 0.0,
                 n: 0,
                 goal: vec![0.0; d],
+                last: start.clone(),
                 t: 0,
                 pick: rng.below(c),
             })
@@ -251,24 +261,29 @@ impl<'m> Stepper<'m> {
         );
         let act = host(pick_per_row(out, &newest));
 
-        // 5. feed the decision back into the action ring.
+        // 5. the command, fed back into the action ring.
         for (i, row) in self.rows.iter_mut().enumerate() {
-            let mut taken = act[i * a..(i + 1) * a].to_vec();
-            taken[a - 1] = if taken[a - 1] > 0.0 { 1.0 } else { 0.0 };
-            *row.actions.back_mut().expect("pushed above") = taken;
+            let raw = &act[i * a..(i + 1) * a];
+            let mut taken = vec![0.0; a];
+            joint_command(raw, &row.last, s.action_horizon, &mut taken[..a - 1]);
+            taken[a - 1] = if raw[a - 1] > 0.0 { 1.0 } else { 0.0 };
+            row.last.copy_from_slice(&taken[..a - 1]);
+            *row.actions.back_mut().expect("pushed above") = taken.clone();
             row.t += 1;
             let rec = &mut recs[i];
             rec.goal = goal[i * d..(i + 1) * d].to_vec();
             rec.frames = frames[i * l * d..(i + 1) * l * d].to_vec();
             rec.actions = actions[i * l * a..(i + 1) * l * a].to_vec();
             rec.mask = mask[i * l..(i + 1) * l].to_vec();
-            rec.action = act[i * a..(i + 1) * a].to_vec();
+            rec.action = raw.to_vec();
+            rec.command = taken;
         }
         recs
     }
 }
 
-/// The command an action asks for: joint targets and the gripper as 1.0 (close) / 0.0 (open).
+/// The command an action asks for when `H = 1`: joint targets and the gripper as 1.0 (close) /
+/// 0.0 (open).
 pub fn to_command(action: &[f32]) -> Vec<f32> {
     let mut c = action.to_vec();
     if let Some(g) = c.last_mut() {
@@ -289,14 +304,25 @@ mod tests {
         let _serial = crate::serial_test();
         // What training computes in one causal pass over a left-aligned sequence must be what
         // inference computes tick by tick with fixed-shape rings — including after the frame ring
-        // (L = 4) and the dynamics ring (K = 4 windows of C = 2) have wrapped.
-        let spec = tiny_spec();
+        // (L = 4) and the dynamics ring (K = 4 windows of C = 2) have wrapped, and with an action
+        // horizon (the ring then holds the commands, not the raw outputs).
+        for horizon in [1, 3] {
+            step_by_step_at(horizon);
+        }
+    }
+
+    fn step_by_step_at(horizon: u8) {
+        let spec = ModelSpec {
+            action_horizon: horizon,
+            ..tiny_spec()
+        };
         let (d, c, l, a) = (16, 2, 4, 3);
         let dev = Device::flex();
         let model = DynaMind::new(&spec, &dev, 9);
         let ep = &synthetic_episodes(&spec, 1, 12, 4)[0];
         let q = embed_instruction(&ep.instruction, d);
-        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &dev, 0);
+        let start = ep.start_joints.clone();
+        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let px = 3 * 32 * 32;
         let recs: Vec<TickRecord> = (0..ep.steps)
             .map(|t| st.step(&ep.frames[t * px..(t + 1) * px]).remove(0))
@@ -347,7 +373,7 @@ mod tests {
             assert_eq!(r.mask.iter().sum::<f32>(), nf as f32);
             let mut acts = vec![0.0; l * a];
             for s in 0..nf - 1 {
-                acts[s * a..(s + 1) * a].copy_from_slice(&to_command(&recs[st0 + s].action));
+                acts[s * a..(s + 1) * a].copy_from_slice(&recs[st0 + s].command);
             }
             close(&r.actions, &acts, "actions ring");
             let out = host(model.actor.forward(
@@ -360,6 +386,15 @@ mod tests {
                 &out[(nf - 1) * a..nf * a],
                 &format!("action at tick {t}"),
             );
+            let last = if t == 0 {
+                &ep.start_joints[..]
+            } else {
+                &recs[t - 1].command[..a - 1]
+            };
+            for ((&l, &out), &cmd) in last.iter().zip(&r.action).zip(&r.command) {
+                let want = l + (out - l) / f32::from(horizon);
+                assert!((cmd - want).abs() < 1e-6, "command at tick {t}");
+            }
         }
         // After 5 closed windows the ring holds windows 2..5: the reasoner sees those.
         let late = recs[9].reason.as_ref().unwrap();

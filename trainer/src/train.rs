@@ -328,7 +328,7 @@ pub fn batch_losses(
                 }
             }
         }
-        target.extend_from_slice(&batch.actions[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
+        target.extend_from_slice(&batch.targets[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
         newest.push(nf - 1);
         // Hybrid assignment: rows 0..B(W+1) are predictions, then B·W ground-truth windows.
         let nh = (tau + 1) / c;

@@ -85,6 +85,10 @@ pub struct FitArgs {
     /// Stride of each conv layer, comma-separated.
     #[arg(long, value_delimiter = ',')]
     conv_strides: Option<Vec<u8>>,
+    /// Ticks ahead the joint outputs aim (1 = this tick's command; the runtime steps 1/H of the
+    /// way from the last command toward them each tick).
+    #[arg(long)]
+    action_horizon: Option<u8>,
     /// Segments per batch.
     #[arg(long)]
     batch: Option<usize>,
@@ -173,6 +177,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     if let Some(s) = &a.conv_strides {
         cfg.spec.conv_strides = heapless::Vec::from_slice(s)
             .map_err(|_| anyhow::anyhow!("--conv-strides: at most 8 layers"))?;
+    }
+    if let Some(h) = a.action_horizon {
+        cfg.spec.action_horizon = h;
     }
     if let Some(b) = a.batch {
         cfg.batch = b;
@@ -364,6 +371,7 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
             &model,
             &cfg.spec,
             std::slice::from_ref(&q),
+            std::slice::from_ref(&ep.start_joints),
             &device,
             cfg.seed,
         );
@@ -372,6 +380,7 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
             .collect();
         golden.push(GoldenEpisode {
             instruction: ep.instruction.clone(),
+            start_joints: ep.start_joints.clone(),
             ticks: recs,
         });
     }
