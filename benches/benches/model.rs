@@ -34,12 +34,13 @@ fn load_graph(bundle: &Path, role: GraphRole) -> (TypedSimpleState, TVec<TValue>
         .model_for_path(bundle.join(&entry.file))
         .expect("onnx");
     let spec = &manifest.spec;
-    let (_, frames) = record_frames(
+    let frames = record_frames(
         usize::from(spec.image_height),
         usize::from(spec.image_width),
         1,
         1,
-    );
+    )
+    .frames;
     let mut inputs = TVec::new();
     for (i, info) in entry.inputs.iter().enumerate() {
         let shape = info.shape.clone();
@@ -114,17 +115,22 @@ fn engine_tick(c: &mut Criterion) {
     for (prec, dir) in [("fp32", &b.fp32), ("int8", &b.int8)] {
         let mut engine = Engine::load(dir).expect("engine");
         let spec = engine.spec().clone();
-        let (instruction, frames) = record_frames(
+        let rec = record_frames(
             usize::from(spec.image_height),
             usize::from(spec.image_width),
             64,
             7,
         );
-        engine.reset(&instruction).expect("reset");
+        let frames = rec.frames;
+        engine.reset(&rec.instruction).expect("reset");
+        engine
+            .step_from(&frames[0], &rec.start_joints)
+            .expect("first tick");
         // Past the point where every ring is full.
         for f in frames
             .iter()
             .cycle()
+            .skip(1)
             .take(usize::from(spec.window) * usize::from(spec.max_windows) + 8)
         {
             engine.step(f).expect("warm-up");

@@ -289,8 +289,18 @@ pub struct BundleReport {
     pub ort_series: Option<Series>,
 }
 
-/// Sim episodes recorded as frames: (instruction, `n` images of `3·height·width` bytes each).
-pub fn record_frames(height: usize, width: usize, n: usize, seed: u64) -> (String, Vec<Vec<u8>>) {
+/// Sim episodes recorded as camera frames for benchmarks.
+pub struct Recorded {
+    /// The first episode's instruction.
+    pub instruction: String,
+    /// The arm's measured joint positions at the first frame.
+    pub start_joints: Vec<f32>,
+    /// `n` images of `3·height·width` bytes each.
+    pub frames: Vec<Vec<u8>>,
+}
+
+/// Sim episodes recorded as frames, back to back, while the scripted expert moves the arm.
+pub fn record_frames(height: usize, width: usize, n: usize, seed: u64) -> Recorded {
     use dynamind_sim::camera::Camera;
     use dynamind_sim::env::Env;
     use dynamind_sim::expert::Expert;
@@ -301,16 +311,18 @@ pub fn record_frames(height: usize, width: usize, n: usize, seed: u64) -> (Strin
     let mut frames = Vec::with_capacity(n);
     let mut rng = Rng::new(seed);
     let mut instruction = String::new();
+    let mut start = Vec::new();
     // Episodes back to back until `n` frames: the expert moves the arm, so frames change as in use.
     while frames.len() < n {
         let task = Task::sample(
             TaskFamily::ALL[frames.len() % TaskFamily::ALL.len()],
             &mut rng,
         );
+        let mut env = Env::new(&cfg, &task, seed, camera);
         if instruction.is_empty() {
             instruction = task.instruction(0);
+            start = env.world().joint_positions().to_vec();
         }
-        let mut env = Env::new(&cfg, &task, seed, camera);
         let mut expert = Expert::new(&task, seed);
         let mut action = vec![0.0f32; dynamind_sim::action_dim(&cfg)];
         while frames.len() < n && !env.done() && env.steps() < env.max_steps() {
@@ -323,7 +335,11 @@ pub fn record_frames(height: usize, width: usize, n: usize, seed: u64) -> (Strin
             }
         }
     }
-    (instruction, frames)
+    Recorded {
+        instruction,
+        start_joints: start,
+        frames,
+    }
 }
 
 fn peak_rss_kib() -> Option<u64> {
@@ -375,6 +391,9 @@ impl PeerEngine {
         match *self {}
     }
     fn step(&mut self, _: &[u8]) -> anyhow::Result<&[f32]> {
+        match *self {}
+    }
+    fn step_from(&mut self, _: &[u8], _: &[f32]) -> anyhow::Result<&[f32]> {
         match *self {}
     }
     fn sample(&self, _: f64, _: &mut Series) {
@@ -431,15 +450,23 @@ fn bench_bundle(
         Engine::load(bundle).with_context(|| format!("loading bundle {}", bundle.display()))?;
     let startup_ms = t0.elapsed().as_secs_f64() * 1e3;
     let spec = engine.spec();
-    let (instruction, frames) = record_frames(
+    let Recorded {
+        instruction,
+        start_joints: start,
+        frames,
+    } = record_frames(
         usize::from(spec.image_height),
         usize::from(spec.image_width),
         args.frames,
         args.seed,
     );
     let frame = |t: usize| frames[t % frames.len()].as_slice();
+    // The first tick steps from the sim arm's start pose (what `action_horizon > 1` bundles need),
+    // every later one from the engine's own previous command.
+    let warmup = args.warmup.max(1);
     engine.reset(&instruction)?;
-    for t in 0..args.warmup {
+    engine.step_from(frame(0), &start)?;
+    for t in 1..warmup {
         engine.step(frame(t))?;
     }
     let peak_rss_kib_tract = peak_rss_kib();
@@ -451,7 +478,8 @@ fn bench_bundle(
         let mut e = load_peer(p, bundle)?;
         peer_startup_ms = Some(t0.elapsed().as_secs_f64() * 1e3);
         e.reset(&instruction)?;
-        for t in 0..args.warmup {
+        e.step_from(frame(0), &start)?;
+        for t in 1..warmup {
             e.step(frame(t))?;
         }
         ort = Some(e);
@@ -467,7 +495,7 @@ fn bench_bundle(
     while start < args.ticks {
         let end = (start + BLOCK_TICKS).min(args.ticks);
         for t in start..end {
-            let img = frame(args.warmup + t);
+            let img = frame(warmup + t);
             let slot = &mut tract_actions[t * a..(t + 1) * a];
             let ((r, dt), counts) = count_allocs(|| {
                 let t0 = Instant::now();
@@ -486,7 +514,7 @@ fn bench_bundle(
         }
         if let Some(e) = ort.as_mut() {
             for t in start..end {
-                let img = frame(args.warmup + t);
+                let img = frame(warmup + t);
                 let t0 = Instant::now();
                 let act = e.step(img)?;
                 let dt = t0.elapsed().as_secs_f64() * 1e6;
@@ -811,8 +839,13 @@ mod tests {
 
     #[test]
     fn recorded_frames_change_as_the_arm_moves() {
-        let (instruction, frames) = record_frames(64, 64, 40, 3);
+        let Recorded {
+            instruction,
+            start_joints,
+            frames,
+        } = record_frames(64, 64, 40, 3);
         assert!(!instruction.is_empty());
+        assert_eq!(start_joints.len(), 3, "one start position per sim joint");
         assert_eq!(frames.len(), 40);
         assert!(frames.iter().all(|f| f.len() == 3 * 64 * 64));
         assert!(

@@ -464,9 +464,11 @@ fn run_cmd(
     let mut engine = engine_for(&cfg, &bundle)?;
     // Warm up: the first run of each graph is several times slower (lazy initialisation, cold
     // caches), and on the arm it would be a missed deadline. One step on a blank frame, then a
-    // reset, so the first real tick starts from empty rings.
+    // reset, so the first real tick starts from empty rings (and its output, stepped from an
+    // arbitrary zero pose, is thrown away).
+    let zeros = vec![0.0f32; usize::from(engine.spec().joints)];
     engine
-        .step(&vec![0u8; engine.image_len()])
+        .step_from(&vec![0u8; engine.image_len()], &zeros)
         .context("warm-up step on a blank frame")?;
     let text = instruction
         .as_deref()

@@ -128,8 +128,10 @@ impl Clock for SimClock {
 
 /// What turns a camera image into an action (the [`Engine`]; scripted policies in tests).
 pub trait Policy {
-    /// One step: image (u8 RGB `[3, H, W]`) → action (joint targets rad, gripper logit).
-    fn step(&mut self, image: &[u8]) -> Result<&[f32], EngineError>;
+    /// One step: image (u8 RGB `[3, H, W]`) and `last`, the joint targets last sent to the arm
+    /// (its measured positions before the first command) → action (joint targets rad, gripper
+    /// logit).
+    fn step(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError>;
     /// What happened inside the last step, if the policy reports it.
     fn info(&self) -> Option<&StepInfo> {
         None
@@ -137,8 +139,8 @@ pub trait Policy {
 }
 
 impl Policy for Engine {
-    fn step(&mut self, image: &[u8]) -> Result<&[f32], EngineError> {
-        Engine::step(self, image)
+    fn step(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError> {
+        Engine::step_from(self, image, last)
     }
     fn info(&self) -> Option<&StepInfo> {
         Some(Engine::info(self))
@@ -146,8 +148,8 @@ impl Policy for Engine {
 }
 
 impl<P: Policy + ?Sized> Policy for &mut P {
-    fn step(&mut self, image: &[u8]) -> Result<&[f32], EngineError> {
-        (**self).step(image)
+    fn step(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError> {
+        (**self).step(image, last)
     }
     fn info(&self) -> Option<&StepInfo> {
         (**self).info()
@@ -544,7 +546,7 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                 let last = self.last_safe.unwrap_or_else(|| self.measured_command());
                 match frames.latest() {
                     None => self.stats.no_frame_ticks += 1,
-                    Some(image) => match self.policy.step(&image) {
+                    Some(image) => match self.policy.step(&image, last.joints_rad()) {
                         Err(_) => {
                             self.stats.engine_errors += 1;
                         }

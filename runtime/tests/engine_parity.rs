@@ -4,7 +4,7 @@
 mod common;
 
 use dynamind_exporter::fixture::tiny_spec;
-use dynamind_firmware_config::model::{Precision, Variant};
+use dynamind_firmware_config::model::{ModelSpec, Precision, Variant};
 use dynamind_runtime::engine::{Engine, EngineError, GoalSource};
 
 fn max_error(engine: &mut Engine, episodes: &[common::Episode]) -> f32 {
@@ -62,6 +62,48 @@ fn fp32_bundle_matches_golden_actions_within_1e_4() {
             info.score
         );
     }
+}
+
+#[test]
+fn a_horizon_bundle_steps_from_the_arm_and_matches_golden() {
+    // action_horizon 4: the act graph aims 4 ticks ahead and each tick's command moves a quarter
+    // of the way from the last one; the command (not the raw output) is fed back into the ring,
+    // so the raw outputs only match the golden if the feedback is right.
+    let spec = ModelSpec {
+        action_horizon: 4,
+        ..tiny_spec()
+    };
+    let fx = common::bundle(&spec, 11, Precision::Fp32);
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    for ep in &common::golden(&fx.run) {
+        engine.reset(&ep.instruction).unwrap();
+        let e = engine.step(&ep.images[0]).unwrap_err();
+        assert!(
+            matches!(e, EngineError::NoLastCommand { horizon: 4 }),
+            "the first tick needs the arm's position, not a guess: {e}"
+        );
+        let mut last = ep.start_joints.clone().expect("golden has start_joints");
+        for (t, (img, want)) in ep.images.iter().zip(&ep.actions).enumerate() {
+            let cmd = engine.step_from(img, &last).unwrap().to_vec();
+            let raw = &engine.info().action[..want.len()];
+            for (g, w) in raw.iter().zip(want) {
+                assert!(
+                    (g - w).abs() <= 1e-4,
+                    "tick {t}: raw {raw:?} vs golden {want:?}"
+                );
+            }
+            for (j, l) in last.iter().enumerate() {
+                let step = l + (raw[j] - l) / 4.0;
+                assert!((cmd[j] - step).abs() < 1e-6, "tick {t} joint {j}");
+            }
+            let j = last.len();
+            last.copy_from_slice(&cmd[..j]);
+        }
+    }
+    let e = engine
+        .step_from(&[0u8; 3 * 32 * 32], &[f32::NAN, 0.0, 0.0])
+        .unwrap_err();
+    assert!(matches!(e, EngineError::LastCommand { .. }), "{e}");
 }
 
 #[test]

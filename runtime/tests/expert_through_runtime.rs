@@ -18,7 +18,7 @@ struct ExpertPolicy<'w> {
 }
 
 impl Policy for ExpertPolicy<'_> {
-    fn step(&mut self, _image: &[u8]) -> Result<&[f32], EngineError> {
+    fn step(&mut self, _image: &[u8], _last: &[f32]) -> Result<&[f32], EngineError> {
         self.expert.act_into(&self.world.borrow(), &mut self.out);
         // The expert says 1.0 / 0.0 for the gripper; the runtime takes a logit (> 0 = close).
         let g = self.out.len() - 1;

@@ -59,6 +59,24 @@ pub enum EngineError {
         /// tract's error chain.
         message: String,
     },
+    /// The first tick of a bundle that steps from the last command came without one.
+    #[error(
+        "the bundle's action_horizon is {horizon}: its first tick steps from the arm's measured joint positions; call Engine::step_from"
+    )]
+    NoLastCommand {
+        /// The spec's `action_horizon`.
+        horizon: u8,
+    },
+    /// The last joint command given to [`Engine::step_from`] does not fit the model.
+    #[error(
+        "the last joint command must be {want} finite values (one per joint), got {got} values or a NaN/Inf"
+    )]
+    LastCommand {
+        /// Values given.
+        got: usize,
+        /// Joints of the model.
+        want: usize,
+    },
     /// The image passed to [`Engine::step`] has the wrong size.
     #[error("image has {got} bytes, the model needs {want} (u8 RGB [3, H, W])")]
     ImageSize {
@@ -462,17 +480,41 @@ impl Engine {
         &self.info
     }
 
-    /// One control tick: `image` (u8 RGB `[3, H, W]`) → action (`joints` targets in rad, then the
-    /// gripper logit, `> 0` = close). No heap allocation of the engine's own.
+    /// One control tick: `image` (u8 RGB `[3, H, W]`) → command (`joints` targets in rad, then the
+    /// gripper logit, `> 0` = close), stepping from the engine's own previous command. A bundle
+    /// with `action_horizon > 1` needs the arm's position at an episode's first tick: use
+    /// [`Engine::step_from`] there (this returns [`EngineError::NoLastCommand`]). No heap
+    /// allocation of the engine's own.
     pub fn step(&mut self, image: &[u8]) -> Result<&[f32], EngineError> {
+        let mut last = [0.0f32; MAX_JOINTS];
+        let j = self
+            .state
+            .own_last(&mut last)
+            .ok_or(EngineError::NoLastCommand {
+                horizon: self.spec.action_horizon,
+            })?;
+        self.step_from(image, &last[..j])
+    }
+
+    /// One control tick stepping from `last`: the joint command sent before this tick (the
+    /// measured joint positions before the first). See the model docs, step 5; with
+    /// `action_horizon = 1` the command is the act graph's output and `last` is not read.
+    pub fn step_from(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError> {
         if image.len() != self.image_len {
             return Err(EngineError::ImageSize {
                 got: image.len(),
                 want: self.image_len,
             });
         }
+        let joints = usize::from(self.spec.joints);
+        if last.len() != joints || last.iter().any(|v| !v.is_finite()) {
+            return Err(EngineError::LastCommand {
+                got: last.len(),
+                want: joints,
+            });
+        }
         let r = &mut self.report;
-        self.state.step(&mut self.graphs, image, r)?;
+        self.state.step(&mut self.graphs, image, last, r)?;
         let action = self.state.action();
         let n = action.len().min(MAX_JOINTS + 1);
         let mut info = StepInfo {
@@ -491,7 +533,7 @@ impl Engine {
         info.action[..n].copy_from_slice(&action[..n]);
         info.goal_norm = self.state.goal().iter().map(|v| v * v).sum::<f32>().sqrt();
         self.info = info;
-        Ok(self.state.action())
+        Ok(self.state.command())
     }
 }
 

@@ -6,8 +6,8 @@
 //! Everything is sized at construction; [`TickState::step`] allocates nothing.
 
 use super::Ring;
-use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting};
+use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting, joint_command};
+use dynamind_firmware_config::{MAX_JOINTS, instruction};
 use std::time::Instant;
 
 /// The bundle's three graphs as one backend runs them. Each call writes its inputs from the
@@ -94,6 +94,9 @@ pub struct TickState {
     in_window: usize,
     goal: Box<[f32]>,
     action: Box<[f32]>,
+    /// The joint command of `action` (step 5), then the gripper logit.
+    command: Box<[f32]>,
+    horizon: u8,
     tick: u64,
 }
 
@@ -116,6 +119,8 @@ impl TickState {
             in_window: 0,
             goal: vec![0.0; d].into_boxed_slice(),
             action: vec![0.0; a].into_boxed_slice(),
+            command: vec![0.0; a].into_boxed_slice(),
+            horizon: spec.action_horizon,
             tick: 0,
         }
     }
@@ -139,16 +144,42 @@ impl TickState {
         &self.goal
     }
 
-    /// The action of the last step (zeros before the first).
+    /// The act graph's output of the last step (zeros before the first).
     pub fn action(&self) -> &[f32] {
         &self.action
     }
 
-    /// One control tick on `image`: the raw action (joint targets in rad, then the gripper logit).
+    /// The command of the last step (zeros before the first): joint commands (rad), then the
+    /// gripper logit.
+    pub fn command(&self) -> &[f32] {
+        &self.command
+    }
+
+    /// The spec's `action_horizon`.
+    pub fn horizon(&self) -> u8 {
+        self.horizon
+    }
+
+    /// The joint command to step from when the caller gives none: this state's own previous
+    /// command, copied into `out`, returning the joint count. `None` at an episode's first tick of
+    /// an `action_horizon > 1` model, which needs the arm's measured position instead.
+    pub fn own_last(&self, out: &mut [f32; MAX_JOINTS]) -> Option<usize> {
+        if self.horizon > 1 && self.tick == 0 {
+            return None;
+        }
+        let j = (self.command.len() - 1).min(MAX_JOINTS);
+        out[..j].copy_from_slice(&self.command[..j]);
+        Some(j)
+    }
+
+    /// One control tick on `image`, stepping from `last` (the joint command before this tick; at
+    /// an episode's first tick the measured joint positions; only read when `action_horizon > 1`).
+    /// Returns the command: joint commands in rad, then the gripper logit.
     pub fn step<G: Graphs>(
         &mut self,
         graphs: &mut G,
         image: &[u8],
+        last: &[f32],
         report: &mut TickReport,
     ) -> Result<&[f32], G::Error> {
         *report = TickReport {
@@ -205,14 +236,16 @@ impl TickState {
         graphs.act(&self.goal, &self.frames, &self.actions, &mut self.action)?;
         report.act_us = us(t0);
 
-        // 5. feed the decision back: joint targets as predicted, gripper as 1.0/0.0.
+        // 5. the command (1/H of the way from `last`), fed back with the gripper as 1.0/0.0.
+        let g = self.command.len() - 1;
+        joint_command(&self.action, last, self.horizon, &mut self.command[..g]);
+        self.command[g] = self.action[g];
         if let Some(slot) = self.actions.newest_mut() {
-            slot.copy_from_slice(&self.action);
-            let g = slot.len() - 1;
+            slot.copy_from_slice(&self.command);
             slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
         }
         self.tick += 1;
-        Ok(&self.action)
+        Ok(&self.command)
     }
 }
 
@@ -237,6 +270,8 @@ mod tests {
         q0: f32,
         reasons: Vec<(u64, Vec<f32>)>,
         acts: Vec<(Vec<f32>, Vec<f32>)>,
+        /// The action ring's first joint column at each act.
+        joints: Vec<Vec<f32>>,
         n: u64,
     }
 
@@ -268,6 +303,8 @@ mod tests {
             let f: Vec<f32> = (0..frames.len()).map(|i| frames.row(i)[0]).collect();
             let a: Vec<f32> = (0..actions.len()).map(|i| actions.row(i)[1]).collect();
             self.acts.push((f, a));
+            self.joints
+                .push((0..actions.len()).map(|i| actions.row(i)[0]).collect());
             out.fill(goal[0]);
             // Gripper logit alternates sign: fed back as 1.0 / 0.0.
             let last = out.len() - 1;
@@ -294,7 +331,7 @@ mod tests {
         st.reset(&mut g, "pick the red block").unwrap();
         let mut rep = TickReport::default();
         for px in 1..=5u8 {
-            st.step(&mut g, &[px], &mut rep).unwrap();
+            st.step(&mut g, &[px], &[0.0], &mut rep).unwrap();
         }
         // Windows close at ticks 1 and 3: h = (1·1 + 0.5·2)/1.5 and (1·3 + 0.5·4)/1.5.
         let (h1, h2) = (2.0 / 1.5, 5.0 / 1.5);
@@ -320,9 +357,44 @@ mod tests {
         assert!(g.q0 != 0.0, "the instruction reached the backend");
         // A reset forgets everything: the next tick reasons on an empty ring again.
         st.reset(&mut g, "pick the red block").unwrap();
-        st.step(&mut g, &[1], &mut rep).unwrap();
+        st.step(&mut g, &[1], &[0.0], &mut rep).unwrap();
         assert_eq!(g.reasons.last().unwrap().1, Vec::<f32>::new());
         assert_eq!(g.acts.last().unwrap().0, vec![1.0]);
+    }
+
+    #[test]
+    fn a_horizon_steps_one_h_th_of_the_way_and_feeds_the_command_back() {
+        // The fake act graph outputs the goal (100 + windows) as the joint target. With H = 4
+        // the command moves a quarter of the way from the last command each tick, and the ring
+        // holds the commands, not the raw targets.
+        let mut spec = spec();
+        spec.action_horizon = 4;
+        let mut st = TickState::new(&spec);
+        let mut g = Fake::default();
+        st.reset(&mut g, "x").unwrap();
+        let mut rep = TickReport::default();
+        let mut last = [20.0f32];
+        let mut sent = Vec::new();
+        for px in 1..=3u8 {
+            let c = st.step(&mut g, &[px], &last, &mut rep).unwrap();
+            sent.push(c[0]);
+            last[0] = c[0];
+        }
+        // Targets 100, 101 (window closed at tick 1), 101.
+        let c0 = 20.0 + (100.0 - 20.0) / 4.0;
+        let c1 = c0 + (101.0 - c0) / 4.0;
+        let c2 = c1 + (101.0 - c1) / 4.0;
+        assert_eq!(sent, vec![c0, c1, c2]);
+        assert_eq!(
+            st.action()[0],
+            101.0,
+            "the raw output is kept for parity checks"
+        );
+        assert_eq!(g.joints[2], vec![c0, c1, 0.0], "commands fed back");
+        // H = 1 ignores `last`: the command is the output itself.
+        let mut st1 = TickState::new(&self::spec());
+        st1.reset(&mut g, "x").unwrap();
+        assert_eq!(st1.step(&mut g, &[1], &[20.0], &mut rep).unwrap()[0], 100.0);
     }
 
     #[test]
@@ -333,8 +405,8 @@ mod tests {
         let mut g = Fake::default();
         st.reset(&mut g, "x").unwrap();
         let mut rep = TickReport::default();
-        st.step(&mut g, &[1], &mut rep).unwrap();
-        st.step(&mut g, &[2], &mut rep).unwrap();
+        st.step(&mut g, &[1], &[0.0], &mut rep).unwrap();
+        st.step(&mut g, &[2], &[0.0], &mut rep).unwrap();
         assert_eq!(g.reasons[1].1, vec![1.5], "plain mean of 1 and 2");
         assert_eq!(rep.score, 1.0);
     }

@@ -15,6 +15,7 @@
 
 use crate::engine::Ring;
 use crate::engine::tick::{GoalSource, Graphs, TickReport, TickState, fill_mask};
+use dynamind_firmware_config::MAX_JOINTS;
 use dynamind_firmware_config::model::{DType, GraphRole, Manifest, ModelSpec, Precision, Variant};
 use ort::environment::Environment;
 use ort::session::{Session, SessionInputValue, builder::GraphOptimizationLevel};
@@ -54,6 +55,9 @@ pub enum PeerError {
         /// ONNX Runtime's message.
         message: String,
     },
+    /// The last joint command is missing or has the wrong length.
+    #[error("last joint command: {0}")]
+    LastCommand(String),
     /// The image has the wrong size.
     #[error("image has {got} bytes, the model needs {want}")]
     ImageSize {
@@ -337,8 +341,27 @@ impl PeerEngine {
         self.state.reset(&mut self.graphs, text)
     }
 
-    /// One tick, as [`crate::engine::Engine::step`].
+    /// One tick, as [`crate::engine::Engine::step`] (from the peer's own previous command).
     pub fn step(&mut self, image: &[u8]) -> Result<&[f32], PeerError> {
+        let mut last = [0.0f32; MAX_JOINTS];
+        let j = self.state.own_last(&mut last).ok_or_else(|| {
+            PeerError::LastCommand(format!(
+                "action_horizon {}: the first tick needs the measured joint positions (step_from)",
+                self.state.horizon()
+            ))
+        })?;
+        self.step_from(image, &last[..j])
+    }
+
+    /// One tick, as [`crate::engine::Engine::step_from`].
+    pub fn step_from(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], PeerError> {
+        if last.len() + 1 != self.state.command().len() {
+            return Err(PeerError::LastCommand(format!(
+                "{} values for {} joints",
+                last.len(),
+                self.state.command().len() - 1
+            )));
+        }
         if image.len() != self.image_len {
             return Err(PeerError::ImageSize {
                 got: image.len(),
@@ -346,7 +369,7 @@ impl PeerEngine {
             });
         }
         let r = &mut self.report;
-        self.state.step(&mut self.graphs, image, r)?;
+        self.state.step(&mut self.graphs, image, last, r)?;
         self.info = PeerStepInfo {
             window_closed: r.window_closed,
             reasoned: r.goal_source == Some(GoalSource::Reasoned),
@@ -354,6 +377,6 @@ impl PeerEngine {
             reason_us: r.reason_us,
             act_us: r.act_us,
         };
-        Ok(self.state.action())
+        Ok(self.state.command())
     }
 }

@@ -115,7 +115,7 @@ impl Scripted {
 }
 
 impl Policy for Scripted {
-    fn step(&mut self, _image: &[u8]) -> Result<&[f32], EngineError> {
+    fn step(&mut self, _image: &[u8], _last: &[f32]) -> Result<&[f32], EngineError> {
         let n = self.calls.get();
         self.calls.set(n + 1);
         if let Some(f) = &mut self.on_call {

@@ -70,9 +70,12 @@ pub fn bundle(spec: &ModelSpec, seed: u64, precision: Precision) -> Fixture {
     }
 }
 
-/// One golden episode: images `[T][3·H·W]`, instruction, expected actions `[T][A]`.
+/// One golden episode: images `[T][3·H·W]`, instruction, expected actions `[T][A]`, and the
+/// measured joint positions the commands start from (absent in golden files older than the
+/// field; those all have `action_horizon` 1).
 pub struct Episode {
     pub instruction: String,
+    pub start_joints: Option<Vec<f32>>,
     pub images: Vec<Vec<u8>>,
     pub actions: Vec<Vec<f32>>,
 }
@@ -97,13 +100,18 @@ pub fn golden_file(path: &Path) -> Vec<Episode> {
             let images = img.data().chunks(per).map(<[u8]>::to_vec).collect();
             let act = st.tensor(&format!("ep{e}.act.action")).unwrap();
             let a = act.shape()[1];
-            let vals: Vec<f32> = act
-                .data()
-                .chunks(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
+            let f32s = |data: &[u8]| -> Vec<f32> {
+                data.chunks(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect()
+            };
+            let vals = f32s(act.data());
             Episode {
                 instruction: meta[&format!("ep{e}.instruction")].clone(),
+                start_joints: st
+                    .tensor(&format!("ep{e}.start_joints"))
+                    .ok()
+                    .map(|t| f32s(t.data())),
                 images,
                 actions: vals.chunks(a).map(<[f32]>::to_vec).collect(),
             }
