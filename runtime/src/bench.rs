@@ -452,7 +452,7 @@ fn bench_bundle(
     let spec = engine.spec();
     let Recorded {
         instruction,
-        start_joints: start,
+        start_joints: start_pose,
         frames,
     } = record_frames(
         usize::from(spec.image_height),
@@ -465,7 +465,7 @@ fn bench_bundle(
     // every later one from the engine's own previous command.
     let warmup = args.warmup.max(1);
     engine.reset(&instruction)?;
-    engine.step_from(frame(0), &start)?;
+    engine.step_from(frame(0), &start_pose)?;
     for t in 1..warmup {
         engine.step(frame(t))?;
     }
@@ -478,7 +478,7 @@ fn bench_bundle(
         let mut e = load_peer(p, bundle)?;
         peer_startup_ms = Some(t0.elapsed().as_secs_f64() * 1e3);
         e.reset(&instruction)?;
-        e.step_from(frame(0), &start)?;
+        e.step_from(frame(0), &start_pose)?;
         for t in 1..warmup {
             e.step(frame(t))?;
         }
