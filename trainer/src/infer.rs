@@ -119,6 +119,17 @@ impl<'m> Stepper<'m> {
         }
     }
 
+    /// Teacher forcing (diagnostics): replace what row `i` fed back at its last tick — the action
+    /// ring's newest slot by `slot` (`[A]`, gripper as 1.0 / 0.0; zeros = history dropped, as
+    /// training's action dropout) and the command the next tick steps from by `last` (`[J]`).
+    pub fn force_command(&mut self, i: usize, slot: &[f32], last: &[f32]) {
+        let row = &mut self.rows[i];
+        if let Some(s) = row.actions.back_mut() {
+            s.copy_from_slice(slot);
+        }
+        row.last.copy_from_slice(last);
+    }
+
     /// One control tick for every row: `images` is u8 `[N, 3, H, W]`. Returns the `N` actions
     /// (`[A]` each, gripper as the logit) and what each graph saw.
     pub fn step(&mut self, images: &[u8]) -> Vec<TickRecord> {
@@ -308,6 +319,33 @@ mod tests {
         // horizon (the ring then holds the commands, not the raw outputs).
         for horizon in [1, 3] {
             step_by_step_at(horizon);
+        }
+    }
+
+    #[test]
+    fn force_command_replaces_what_the_next_tick_sees_and_steps_from() {
+        let _serial = crate::serial_test();
+        let spec = ModelSpec {
+            action_horizon: 2,
+            ..tiny_spec()
+        };
+        let dev = Device::flex();
+        let model = DynaMind::new(&spec, &dev, 3);
+        let ep = &synthetic_episodes(&spec, 1, 4, 2)[0];
+        let q = embed_instruction(&ep.instruction, 16);
+        let start = ep.start_joints.clone();
+        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
+        let px = 3 * 32 * 32;
+        st.step(&ep.frames[..px]);
+        st.force_command(0, &[0.0; 3], &[0.5, -0.5]);
+        let r = st.step(&ep.frames[px..2 * px]).remove(0);
+        assert_eq!(
+            &r.actions[..3],
+            &[0.0; 3],
+            "the forced slot is what the act graph saw"
+        );
+        for (j, l) in [0.5f32, -0.5].iter().enumerate() {
+            assert!((r.command[j] - (l + (r.action[j] - l) / 2.0)).abs() < 1e-6);
         }
     }
 
