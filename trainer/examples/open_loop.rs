@@ -34,6 +34,7 @@ fn main() -> anyhow::Result<()> {
     // Ticks where the expert moves (step norm above 0.02 rad), per tenth of the episode.
     let (mut cos_sum, mut cos_n) = ([0.0f64; 10], [0usize; 10]);
     let (mut err2, mut moving, mut copy2) = (0.0f64, 0usize, 0.0f64);
+    let zeros = vec![0.0; a];
     for ep in &eps {
         let q = embed_instruction(&ep.instruction, usize::from(spec.embed_dim));
         let mut st = Stepper::new(
@@ -70,7 +71,6 @@ fn main() -> anyhow::Result<()> {
                 );
                 copy2 += f64::from(norm(&d_exp).powi(2));
             }
-            let zeros = vec![0.0; a];
             st.force_command(0, if no_history { &zeros } else { want }, &want[..j]);
             prev.copy_from_slice(&want[..j]);
         }

@@ -11,8 +11,8 @@ use dynamind_sim::env::Env;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{Task, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
+use dynamind_trainer::eval::run_episodes;
 use dynamind_trainer::files::{load_model, read_spec};
-use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -64,25 +64,7 @@ fn main() -> anyhow::Result<()> {
             "{file}: the replayed first frame differs from the recorded one"
         );
     }
-    let starts: Vec<Vec<f32>> = envs
-        .iter()
-        .map(|e| e.world().joint_positions().to_vec())
-        .collect();
-    let mut st = Stepper::new(&model, &spec, &qs, &starts, &dev, 0);
-    let px = camera.frame_len();
-    let mut images = vec![0u8; envs.len() * px];
-    while !envs.iter().all(Env::done) {
-        for (i, env) in envs.iter().enumerate() {
-            if !env.done() {
-                env.observe(&mut images[i * px..(i + 1) * px]);
-            }
-        }
-        for (env, rec) in envs.iter_mut().zip(st.step(&images)) {
-            if !env.done() {
-                env.step(&rec.command)?;
-            }
-        }
-    }
+    run_episodes(&model, &spec, &mut envs, &qs, &dev, 0, |_, _| {}).map_err(anyhow::Error::msg)?;
     let ok = envs.iter().filter(|e| e.success()).count();
     println!(
         "{}: {ok}/{} successes on the training worlds of {}",

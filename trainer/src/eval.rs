@@ -60,6 +60,47 @@ pub struct EvalPlan {
     pub held_out: bool,
 }
 
+/// Run `envs` closed loop side by side, episode `i` with instruction embedding `qs[i]`, each
+/// from its arm's measured start position, until every one is done; `progress(tick, max)` after
+/// each tick. `seed` drives the random weightings.
+pub fn run_episodes(
+    model: &DynaMind,
+    spec: &ModelSpec,
+    envs: &mut [Env],
+    qs: &[Vec<f32>],
+    device: &Device,
+    seed: u64,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(), String> {
+    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let starts: Vec<Vec<f32>> = envs
+        .iter()
+        .map(|e| e.world().joint_positions().to_vec())
+        .collect();
+    let mut stepper = Stepper::new(model, spec, qs, &starts, device, seed);
+    let mut images = vec![0u8; envs.len() * px];
+    let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
+    for tick in 0..max {
+        if envs.iter().all(Env::done) {
+            break;
+        }
+        for (i, env) in envs.iter().enumerate() {
+            // Finished episodes keep their last image; their rows are computed and ignored.
+            if !env.done() {
+                env.observe(&mut images[i * px..(i + 1) * px]);
+            }
+        }
+        let recs = stepper.step(&images);
+        for (env, rec) in envs.iter_mut().zip(&recs) {
+            if !env.done() {
+                env.step(&rec.command).map_err(|e| e.to_string())?;
+            }
+        }
+        progress(tick, max);
+    }
+    Ok(())
+}
+
 /// Run the plan's closed-loop episodes. Episode `i` of family `f` is laid out from
 /// `derive_seed(seed, 1000·f + i)`, so two models are compared on identical worlds.
 pub fn evaluate(
@@ -83,7 +124,6 @@ pub fn evaluate(
         usize::from(spec.image_width),
     );
     let camera = Camera::new(h, w);
-    let px = 3 * h * w;
     let d = usize::from(spec.embed_dim);
     let mut out = Vec::new();
     for &fam in &plan.families {
@@ -104,31 +144,15 @@ pub fn evaluate(
             subtasks_total += task.subtasks.len();
             envs.push(Env::new(&cfg, &task, s, camera));
         }
-        let starts: Vec<Vec<f32>> = envs
-            .iter()
-            .map(|e| e.world().joint_positions().to_vec())
-            .collect();
-        let mut stepper = Stepper::new(model, spec, &qs, &starts, device, seed ^ fi);
-        let mut images = vec![0u8; episodes * px];
-        let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
-        for tick in 0..max {
-            if envs.iter().all(Env::done) {
-                break;
-            }
-            for (i, env) in envs.iter().enumerate() {
-                // Finished episodes keep their last image; their rows are computed and ignored.
-                if !env.done() {
-                    env.observe(&mut images[i * px..(i + 1) * px]);
-                }
-            }
-            let recs = stepper.step(&images);
-            for (env, rec) in envs.iter_mut().zip(&recs) {
-                if !env.done() {
-                    env.step(&rec.command).map_err(|e| e.to_string())?;
-                }
-            }
-            progress(fam.name(), tick, max);
-        }
+        run_episodes(
+            model,
+            spec,
+            &mut envs,
+            &qs,
+            device,
+            seed ^ fi,
+            |tick, max| progress(fam.name(), tick, max),
+        )?;
         let successes = envs.iter().filter(|e| e.success()).count();
         out.push(FamilyResult {
             family: fam.name().to_string(),

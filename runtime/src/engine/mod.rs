@@ -506,11 +506,10 @@ impl Engine {
                 want: self.image_len,
             });
         }
-        let joints = usize::from(self.spec.joints);
-        if last.len() != joints || last.iter().any(|v| !v.is_finite()) {
+        if !self.state.fits_last(last) {
             return Err(EngineError::LastCommand {
                 got: last.len(),
-                want: joints,
+                want: usize::from(self.spec.joints),
             });
         }
         let r = &mut self.report;

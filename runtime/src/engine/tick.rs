@@ -160,6 +160,11 @@ impl TickState {
         self.horizon
     }
 
+    /// Whether `last` can be stepped from: one finite value per joint.
+    pub fn fits_last(&self, last: &[f32]) -> bool {
+        last.len() + 1 == self.command.len() && last.iter().all(|v| v.is_finite())
+    }
+
     /// The joint command to step from when the caller gives none: this state's own previous
     /// command, copied into `out`, returning the joint count. `None` at an episode's first tick of
     /// an `action_horizon > 1` model, which needs the arm's measured position instead.

@@ -355,9 +355,9 @@ impl PeerEngine {
 
     /// One tick, as [`crate::engine::Engine::step_from`].
     pub fn step_from(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], PeerError> {
-        if last.len() + 1 != self.state.command().len() {
+        if !self.state.fits_last(last) {
             return Err(PeerError::LastCommand(format!(
-                "{} values for {} joints",
+                "{} values for {} joints, or a NaN/Inf among them",
                 last.len(),
                 self.state.command().len() - 1
             )));
