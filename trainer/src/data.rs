@@ -7,7 +7,63 @@
 use crate::rng::Rng;
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::ModelSpec;
+use dynamind_sim::tasks::{Colour, Task};
 use std::path::Path;
+
+/// Number of values per tick in [`Episode::blocks_xy`].
+pub const BLOCKS_XY: usize = 2 * Colour::ALL.len();
+
+/// Image position of the pixels drawn exactly in `rgb` in a channel-first `[3, h, w]` frame:
+/// their mean, scaled so the image spans −1..1 on both axes (x to the right, y down), or `None`
+/// when no pixel has that colour. Block colours are drawn flat and used by nothing else
+/// (`dynamind_sim::camera`), so this is where the camera shows the block.
+pub fn centroid(frame: &[u8], h: usize, w: usize, rgb: [u8; 3]) -> Option<[f32; 2]> {
+    let (mut n, mut sx, mut sy) = (0usize, 0usize, 0usize);
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if frame[i] == rgb[0] && frame[h * w + i] == rgb[1] && frame[2 * h * w + i] == rgb[2] {
+                n += 1;
+                sx += x;
+                sy += y;
+            }
+        }
+    }
+    (n > 0).then(|| {
+        let f = |s: usize, len: usize| (s as f32 / n as f32 + 0.5) / len as f32 * 2.0 - 1.0;
+        [f(sx, w), f(sy, h)]
+    })
+}
+
+/// [`Episode::target_xy`] and [`Episode::blocks_xy`] for `steps` frames; `named` is the colour the
+/// instruction names (the first subtask's block), if any.
+fn image_positions(
+    frames: &[u8],
+    steps: usize,
+    h: usize,
+    w: usize,
+    named: Option<Colour>,
+) -> (Vec<f32>, Vec<f32>) {
+    let px = 3 * h * w;
+    let (mut target, mut blocks) = (
+        Vec::with_capacity(2 * steps),
+        Vec::with_capacity(BLOCKS_XY * steps),
+    );
+    for k in 0..steps {
+        let frame = &frames[k * px..(k + 1) * px];
+        for c in Colour::ALL {
+            let xy = centroid(frame, h, w, c.rgb()).unwrap_or([f32::NAN; 2]);
+            blocks.extend_from_slice(&xy);
+            if named == Some(c) {
+                target.extend_from_slice(&xy);
+            }
+        }
+        if named.is_none() {
+            target.extend_from_slice(&[f32::NAN; 2]);
+        }
+    }
+    (target, blocks)
+}
 
 /// One demonstration held in memory.
 #[derive(Debug, Clone)]
@@ -24,6 +80,12 @@ pub struct Episode {
     pub instruction: String,
     /// Task family name (for reporting).
     pub family: String,
+    /// Per tick, the named block's position in the image (`[x, y]` in −1..1, [`centroid`]);
+    /// `NaN` where none of its pixels is visible. The auxiliary target of `LossWeights::target_aux`.
+    pub target_xy: Vec<f32>,
+    /// Per tick, every block's image position in [`Colour::ALL`] order (`5 × [x, y]`), `NaN`
+    /// where a block is hidden. The auxiliary target of `LossWeights::blocks_aux`.
+    pub blocks_xy: Vec<f32>,
 }
 
 /// Errors reading a demonstration data set.
@@ -100,8 +162,16 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
                 ep.joint_positions.len()
             )));
         }
+        let named = Task::from_id(&entry.task)
+            .map_err(|e| mismatch(format!("task id: {e}")))?
+            .subtasks
+            .first()
+            .map(|s| s.colour);
+        let (target_xy, blocks_xy) = image_positions(&ep.frames, t, h, w, named);
         out.push(Episode {
             start_joints: ep.joint_positions[..j].to_vec(),
+            target_xy,
+            blocks_xy,
             frames: ep.frames,
             actions: ep.actions,
             steps: t,
@@ -145,6 +215,10 @@ pub struct Batch {
     pub valid: Vec<bool>,
     /// Whether segment `b` starts at its episode's first frame.
     pub at_start: Vec<bool>,
+    /// `[B, T, 2]` from [`Episode::target_xy`] (`NaN`: hidden, masked out of its loss).
+    pub target_xy: Vec<f32>,
+    /// `[B, T, BLOCKS_XY]` from [`Episode::blocks_xy`].
+    pub blocks_xy: Vec<f32>,
 }
 
 /// Cut a batch of `b` segments of `t` frames from `episodes`.
@@ -171,6 +245,8 @@ pub fn sample_batch(
         q: Vec::with_capacity(b * d),
         valid: Vec::with_capacity(b * t),
         at_start: Vec::with_capacity(b),
+        target_xy: Vec::with_capacity(b * t * 2),
+        blocks_xy: Vec::with_capacity(b * t * BLOCKS_XY),
     };
     for _ in 0..b {
         let ei = rng.below(episodes.len());
@@ -198,6 +274,12 @@ pub fn sample_batch(
                 .targets
                 .extend_from_slice(&ep.actions[ahead * a..ahead * a + a - 1]);
             batch.targets.push(ep.actions[i * a + a - 1]);
+            batch
+                .target_xy
+                .extend_from_slice(&ep.target_xy[2 * i..2 * i + 2]);
+            batch
+                .blocks_xy
+                .extend_from_slice(&ep.blocks_xy[BLOCKS_XY * i..BLOCKS_XY * (i + 1)]);
         }
         batch.q.extend_from_slice(&qs[ei]);
         batch.at_start.push(start == 0);
@@ -226,6 +308,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             };
             let mut frames = vec![0u8; steps * 3 * h * w];
             let mut actions = vec![0.0; steps * a];
+            // The auxiliary target is the corner the instruction names, in −1..1.
+            let mut target_xy = Vec::with_capacity(2 * steps);
             for k in 0..steps {
                 let (x, y) = pos(k);
                 let (cx, cy) = ((x * w as f32) as usize, (y * h as f32) as usize);
@@ -243,6 +327,7 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                     act[1] = ny;
                 }
                 act[a - 1] = if 2 * k >= steps { 1.0 } else { 0.0 };
+                target_xy.extend_from_slice(&[gx * 2.0 - 1.0, gy * 2.0 - 1.0]);
             }
             // The square starts at (x0, y0); the "joints" are its coordinates.
             let mut start_joints = vec![0.0; a - 1];
@@ -262,6 +347,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 }
                 .into(),
                 family: "synthetic".into(),
+                target_xy,
+                blocks_xy: vec![f32::NAN; BLOCKS_XY * steps],
             }
         })
         .collect()
@@ -303,9 +390,66 @@ mod tests {
                 &b.actions[tau * a..(tau + 1) * a],
                 &ep.actions[i * a..(i + 1) * a]
             );
+            assert_eq!(
+                &b.target_xy[tau * 2..tau * 2 + 2],
+                &ep.target_xy[i * 2..i * 2 + 2]
+            );
         }
+        assert_eq!(b.blocks_xy.len(), 8 * BLOCKS_XY);
         // H = 1: the target is the tick's own action.
         let b1 = sample_batch(&eps, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
         assert_eq!(b1.targets, b1.actions);
+    }
+
+    #[test]
+    fn centroids_are_where_the_sim_put_the_blocks() {
+        // Render real sim worlds and compare each block's centroid with its position (the camera
+        // maps x → x·w, y → (1 − y)·h); a block the arm covers must still be found or be NaN.
+        use dynamind_sim::camera::Camera;
+        use dynamind_sim::world::World;
+        let cam = Camera::new(64, 64);
+        let mut img = vec![0u8; cam.frame_len()];
+        let mut checked = 0;
+        for seed in 0..6 {
+            let task = Task::from_id("reach/green").unwrap();
+            let world = World::new(&dynamind_sim::default_config(), &task, seed);
+            cam.render(&world, &mut img);
+            let (target, blocks) = image_positions(&img, 1, 64, 64, Some(Colour::Green));
+            for (k, b) in world.blocks().iter().enumerate() {
+                let got = &blocks[2 * (b.colour as usize)..2 * (b.colour as usize) + 2];
+                assert!(got[0].is_finite(), "seed {seed}: block {k} not found");
+                let want = [2.0 * b.pos[0] - 1.0, 1.0 - 2.0 * b.pos[1]];
+                // Within 1.5 px (a pixel is 2/64 wide); the arm may hide part of a block.
+                if (b.pos[0] - 0.5).abs() > 0.06 {
+                    for ax in 0..2 {
+                        assert!(
+                            (got[ax] - want[ax]).abs() < 3.0 / 64.0,
+                            "seed {seed}: {got:?} vs {want:?}"
+                        );
+                    }
+                    checked += 1;
+                }
+                if b.colour == Colour::Green {
+                    assert_eq!(&target[..], got);
+                }
+            }
+        }
+        assert!(checked >= 20, "only {checked} blocks clear of the arm");
+        // A colour that is not in the picture is NaN, and so is the target with no named block.
+        let blank = vec![0u8; 3 * 8 * 8];
+        assert_eq!(centroid(&blank, 8, 8, Colour::Red.rgb()), None);
+        let (t, _) = image_positions(&blank, 1, 8, 8, None);
+        assert!(t.iter().all(|v| v.is_nan()));
+        // Two pixels at (1, 2) and (3, 2) of an 8×8 image: mean (2, 2) → ((2.5 / 8)·2 − 1, …).
+        let mut two = vec![0u8; 3 * 64];
+        for i in [2 * 8 + 1, 2 * 8 + 3] {
+            two[i] = 225;
+            two[64 + i] = 30;
+            two[128 + i] = 30;
+        }
+        assert_eq!(
+            centroid(&two, 8, 8, Colour::Red.rgb()),
+            Some([-0.375, -0.375])
+        );
     }
 }

@@ -304,8 +304,13 @@ impl Actor {
     /// `goal [B, D]`, `frames [B, L, D]`, `actions [B, L, A]` → head output at every frame token
     /// `[B, L, A]` (slot `i` is the action after frame `i`; causal, so it never sees `actions[i..]`).
     pub fn forward(&self, goal: Tensor<2>, frames: Tensor<3>, actions: Tensor<3>) -> Tensor<3> {
+        self.head.forward(self.hidden(goal, frames, actions))
+    }
+
+    /// The final-LayerNorm state at each frame token, `[B, L, D]`: what [`Actor::forward`] feeds
+    /// its head (the head acts per token, so reading it here is the same computation).
+    pub fn hidden(&self, goal: Tensor<2>, frames: Tensor<3>, actions: Tensor<3>) -> Tensor<3> {
         let [b, l, d] = frames.dims();
-        let a_dim = actions.dims()[2];
         let device = frames.device();
         let gp = self.goal_proj.forward(goal).reshape([b, 1, d]);
         let ts = self.timestep.val().slice_dim(0, 0..l).unsqueeze::<3>();
@@ -318,12 +323,12 @@ impl Actor {
         for block in &self.blocks {
             x = block.forward(x, gp.clone(), causal.clone());
         }
-        let y = self.head.forward(self.ln_f.forward(x)); // [B, 2L+1, A]
+        let y = self.ln_f.forward(x); // [B, 2L+1, D]
         // Frame tokens sit at positions 1, 3, 5, …: drop the goal token and take every other one.
         y.slice([0..b, 1..2 * l + 1])
-            .reshape([b, l, 2, a_dim])
-            .slice([0..b, 0..l, 0..1, 0..a_dim])
-            .reshape([b, l, a_dim])
+            .reshape([b, l, 2, d])
+            .slice([0..b, 0..l, 0..1, 0..d])
+            .reshape([b, l, d])
     }
 }
 
@@ -360,13 +365,55 @@ impl DynaMind {
             },
             actor: Actor::new(spec, device),
         };
-        // Burn initialises parameters lazily; draw them now, while the seed lock is held.
-        model.materialize()
+        // Burn draws parameters lazily, at their first use, from the device RNG seeded above
+        // (`materialize` only merges reparameterisations, it draws nothing). Nothing else draws
+        // from that RNG before the first forward pass, so a seed gives the same weights; the lock
+        // serialises the seeding, not the draws, which is why tests that build models run serially.
+        model
     }
 }
 
 /// Serialises every seeded initialisation in the process (see [`DynaMind::new`]).
 static INIT_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Training-only read-outs (`LossWeights::target_aux`, `LossWeights::blocks_aux`): linear heads
+/// that give the network a direct, every-tick signal for where things are in the image. They are
+/// not part of the policy: not in `model.safetensors`, not exported, not run at inference.
+#[derive(Module, Debug)]
+pub struct AuxHeads {
+    /// Actor frame-token state (`Actor::hidden`) → the named block's image position `[x, y]`.
+    pub target: Linear,
+    /// Frame embedding `e_t` → every block's image position (`data::BLOCKS_XY` values).
+    pub blocks: Linear,
+}
+
+impl AuxHeads {
+    /// Zero-initialised heads for `spec`. Burn draws parameters lazily, at their first use, from
+    /// the device RNG that [`DynaMind::new`] seeded; zeros draw nothing, so adding the heads
+    /// leaves the policy's initial weights exactly as without them (a linear read-out learns
+    /// from zero: its weight gradient is the input times the error).
+    pub fn new(spec: &ModelSpec, device: &Device) -> Self {
+        let d = usize::from(spec.embed_dim);
+        let zeros = |n| {
+            LinearConfig::new(d, n)
+                .with_initializer(Initializer::Zeros)
+                .init(device)
+        };
+        AuxHeads {
+            target: zeros(2),
+            blocks: zeros(crate::data::BLOCKS_XY),
+        }
+    }
+}
+
+/// What the optimiser trains: the policy and, when an auxiliary loss is on, its heads.
+#[derive(Module, Debug)]
+pub struct TrainNet {
+    /// The policy (CONTRACTS §2).
+    pub model: DynaMind,
+    /// Present when `target_aux` or `blocks_aux` is positive.
+    pub aux: Option<AuxHeads>,
+}
 
 /// A 1-D index tensor.
 pub fn index_tensor(idx: &[usize], device: &Device) -> Tensor<1, Int> {

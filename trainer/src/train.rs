@@ -1,13 +1,14 @@
 //! The training configuration, the loss of one batch, and the optimisation loop with CSV logging
 //! and checkpoints.
 
+use crate::data::BLOCKS_XY;
 use crate::data::{Batch, Episode, embed_instruction, sample_batch};
 use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, tensor,
 };
-use crate::model::{DynaMind, index_tensor, pick_per_row};
+use crate::model::{AuxHeads, DynaMind, TrainNet, index_tensor, pick_per_row};
 use crate::rng::Rng;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
@@ -29,6 +30,21 @@ pub struct LossWeights {
     pub dynamics: f32,
     /// Action loss (joint MSE + gripper BCE).
     pub action: f32,
+    /// Masked MSE of a linear read-out of the actor's frame-token state to the named block's
+    /// image position (`Episode::target_xy`); 0 = off. Not in the paper: a training-only signal
+    /// for the image → target map (trainer README, lab log e16–).
+    #[serde(default)]
+    pub target_aux: f32,
+    /// Masked MSE of a linear read-out of each `e_t` to every block's image position; 0 = off.
+    #[serde(default)]
+    pub blocks_aux: f32,
+}
+
+impl LossWeights {
+    /// Whether any auxiliary head is trained.
+    pub fn has_aux(&self) -> bool {
+        self.target_aux > 0.0 || self.blocks_aux > 0.0
+    }
 }
 
 /// The hybrid goal assignment schedule: probability of the ground-truth goal per trained tick.
@@ -121,6 +137,8 @@ impl TrainConfig {
                 saliency: 1.0,
                 dynamics: 1.0,
                 action: 1.0,
+                target_aux: 0.0,
+                blocks_aux: 0.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
             detach_dynamics: false,
@@ -155,6 +173,19 @@ impl TrainConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(format!("lr = {}: must be positive and finite", self.lr));
+        }
+        let lw = &self.loss_weights;
+        for (name, x) in [
+            ("loss_weights.consistency", lw.consistency),
+            ("loss_weights.saliency", lw.saliency),
+            ("loss_weights.dynamics", lw.dynamics),
+            ("loss_weights.action", lw.action),
+            ("loss_weights.target_aux", lw.target_aux),
+            ("loss_weights.blocks_aux", lw.blocks_aux),
+        ] {
+            if !(x >= 0.0 && x.is_finite()) {
+                return Err(format!("{name} = {x}: must be finite and ≥ 0"));
+            }
         }
         for (name, p) in [
             ("start_prob", self.start_prob),
@@ -194,18 +225,35 @@ pub struct Losses {
     pub action_mse: f32,
     /// Gripper BCE.
     pub action_bce: f32,
+    /// Weighted sum of the auxiliary losses (0 when they are off).
+    pub aux: f32,
+}
+
+/// Image positions with `NaN` for "not visible" → (values with 0 there, mask of 1 per visible
+/// `[x, y]` pair).
+fn visible_xy(xy: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let mask = xy
+        .chunks_exact(2)
+        .map(|p| f32::from(u8::from(p[0].is_finite() && p[1].is_finite())))
+        .collect();
+    let vals = xy
+        .iter()
+        .map(|&v| if v.is_finite() { v } else { 0.0 })
+        .collect();
+    (vals, mask)
 }
 
 /// The loss of one batch. `step` sets the hybrid probability; `rng` draws the hybrid choices, the
 /// actor ticks and the random weightings.
 pub fn batch_losses(
-    model: &DynaMind,
+    net: &TrainNet,
     batch: &Batch,
     cfg: &TrainConfig,
     step: usize,
     rng: &mut Rng,
     device: &Device,
 ) -> Losses {
+    let model = &net.model;
     let s = &cfg.spec;
     let (d, c, l, a) = (
         usize::from(s.embed_dim),
@@ -339,6 +387,24 @@ pub fn batch_losses(
             bi * (nw + 1) + nh
         });
     }
+    let lw = &cfg.loss_weights;
+    let mut l_aux = zero();
+    if let (Some(aux), true) = (&net.aux, lw.blocks_aux > 0.0) {
+        // Every frame's embedding → every block's image position.
+        let (vals, mut mask) = visible_xy(&batch.blocks_xy);
+        let k = BLOCKS_XY / 2;
+        for (i, m) in mask.iter_mut().enumerate() {
+            *m *= f32::from(u8::from(batch.valid[i / k]));
+        }
+        let pred = aux.blocks.forward(e.clone()).reshape([b * t, k, 2]);
+        l_aux = l_aux
+            + masked_mse(
+                pred,
+                tensor(vals, [b * t, k, 2], device),
+                tensor(mask, [b * t, k], device),
+            )
+            .mul_scalar(lw.blocks_aux);
+    }
     let (l_mse, l_bce) = if m == 0 {
         (zero(), zero())
     } else {
@@ -360,10 +426,29 @@ pub fn batch_losses(
         let frames = e
             .select(0, index_tensor(&frame_idx, device))
             .reshape([m, l, d]);
-        let out = model
+        let hidden = model
             .actor
-            .forward(goal, frames, tensor(act_in, [m, l, a], device));
-        let pred = pick_per_row(out, &newest);
+            .hidden(goal, frames, tensor(act_in, [m, l, a], device));
+        let state = pick_per_row(hidden, &newest); // [M, D]
+        if let (Some(aux), true) = (&net.aux, lw.target_aux > 0.0) {
+            // The actor's state at the tick → where the named block is in the image.
+            let xy: Vec<f32> = ticks
+                .iter()
+                .flat_map(|&(bi, tau)| {
+                    let i = (bi * t + tau) * 2;
+                    [batch.target_xy[i], batch.target_xy[i + 1]]
+                })
+                .collect();
+            let (vals, mask) = visible_xy(&xy);
+            l_aux = l_aux
+                + masked_mse(
+                    aux.target.forward(state.clone()).reshape([m, 1, 2]),
+                    tensor(vals, [m, 1, 2], device),
+                    tensor(mask, [m, 1], device),
+                )
+                .mul_scalar(lw.target_aux);
+        }
+        let pred = model.actor.head.forward(state);
         action_losses(
             pred,
             tensor(target, [m, a], device),
@@ -371,8 +456,8 @@ pub fn batch_losses(
         )
     };
 
-    let lw = &cfg.loss_weights;
-    let total = l_cons.clone().mul_scalar(lw.consistency)
+    let total = l_aux.clone()
+        + l_cons.clone().mul_scalar(lw.consistency)
         + l_sal.clone().mul_scalar(lw.saliency)
         + l_dyn.clone().mul_scalar(lw.dynamics)
         + (l_mse.clone() + l_bce.clone()).mul_scalar(lw.action);
@@ -383,6 +468,7 @@ pub fn batch_losses(
         dynamics: scalar(&l_dyn),
         action_mse: scalar(&l_mse),
         action_bce: scalar(&l_bce),
+        aux: scalar(&l_aux),
     }
 }
 
@@ -409,17 +495,19 @@ pub struct LogRow {
     pub action_bce: f32,
     /// Training throughput of this step (frames/s).
     pub frames_per_s: f32,
+    /// Weighted auxiliary losses (`LossWeights::target_aux`, `blocks_aux`); 0 when off.
+    pub aux: f32,
 }
 
 /// CSV header of the loss log.
 pub const CSV_HEADER: &str =
-    "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s";
+    "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s,aux";
 
 impl LogRow {
     /// The CSV line (no newline).
     pub fn csv(&self) -> String {
         format!(
-            "{},{:.6e},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.1}",
+            "{},{:.6e},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.1},{:.6}",
             self.step,
             self.lr,
             self.p_gt,
@@ -429,14 +517,16 @@ impl LogRow {
             self.dynamics,
             self.action_mse,
             self.action_bce,
-            self.frames_per_s
+            self.frames_per_s,
+            self.aux
         )
     }
 
-    /// Parse a CSV line written by [`LogRow::csv`].
+    /// Parse a CSV line written by [`LogRow::csv`], or by the 10-column log of runs made before
+    /// the `aux` column (read as 0).
     pub fn parse(line: &str) -> Option<LogRow> {
         let f: Vec<&str> = line.trim().split(',').collect();
-        if f.len() != 10 {
+        if f.len() != 10 && f.len() != 11 {
             return None;
         }
         Some(LogRow {
@@ -450,14 +540,19 @@ impl LogRow {
             action_mse: f[7].parse().ok()?,
             action_bce: f[8].parse().ok()?,
             frames_per_s: f[9].parse().ok()?,
+            aux: match f.get(10) {
+                Some(v) => v.parse().ok()?,
+                None => 0.0,
+            },
         })
     }
 }
 
 /// A model, its optimiser and the sampling state: everything a checkpoint holds.
 pub struct Trainer {
-    /// The model (on the autodiff device); `None` only inside [`Trainer::step`].
-    model: Option<DynaMind>,
+    /// The model and any auxiliary heads (on the autodiff device); `None` only inside
+    /// [`Trainer::step`].
+    net: Option<TrainNet>,
     /// AdamW state.
     pub optim: ModuleOptimizer,
     /// Sampling RNG.
@@ -476,7 +571,13 @@ impl Trainer {
     /// A fresh run: model initialised from `cfg.seed`.
     pub fn new(cfg: TrainConfig, episodes: &[Episode]) -> Self {
         let device = Device::flex().autodiff();
-        let model = DynaMind::new(&cfg.spec, &device, cfg.seed);
+        let net = TrainNet {
+            model: DynaMind::new(&cfg.spec, &device, cfg.seed),
+            aux: cfg
+                .loss_weights
+                .has_aux()
+                .then(|| AuxHeads::new(&cfg.spec, &device)),
+        };
         let optim = AdamWConfig::new()
             .with_weight_decay(cfg.weight_decay)
             .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
@@ -487,7 +588,7 @@ impl Trainer {
             .map(|e| embed_instruction(&e.instruction, d))
             .collect();
         Trainer {
-            model: Some(model),
+            net: Some(net),
             optim,
             rng: Rng::new(cfg.seed.wrapping_add(1)),
             step: 0,
@@ -499,12 +600,12 @@ impl Trainer {
 
     /// The model being trained.
     pub fn model(&self) -> &DynaMind {
-        self.model.as_ref().expect("model present between steps")
+        &self.net().model
     }
 
-    /// Replace the model (resuming from a checkpoint).
-    pub fn set_model(&mut self, model: DynaMind) {
-        self.model = Some(model);
+    /// The model with its auxiliary heads.
+    pub fn net(&self) -> &TrainNet {
+        self.net.as_ref().expect("model present between steps")
     }
 
     /// Run one optimisation step; returns its log row.
@@ -520,12 +621,12 @@ impl Trainer {
             cfg.start_prob,
             &mut self.rng,
         );
-        let model = self.model.take().expect("model present between steps");
-        let losses = batch_losses(&model, &batch, cfg, self.step, &mut self.rng, &self.device);
+        let net = self.net.take().expect("model present between steps");
+        let losses = batch_losses(&net, &batch, cfg, self.step, &mut self.rng, &self.device);
         let total = scalar(&losses.total);
-        let grads = GradientsParams::from_grads(losses.total.backward(), &model);
+        let grads = GradientsParams::from_grads(losses.total.backward(), &net);
         let lr = cfg.lr_at(self.step);
-        self.model = Some(self.optim.step(lr, model, grads));
+        self.net = Some(self.optim.step(lr, net, grads));
         let row = LogRow {
             step: self.step,
             lr,
@@ -536,6 +637,7 @@ impl Trainer {
             dynamics: losses.dynamics,
             action_mse: losses.action_mse,
             action_bce: losses.action_bce,
+            aux: losses.aux,
             frames_per_s: (batch.b * batch.t) as f32 / t0.elapsed().as_secs_f32().max(1e-6),
         };
         self.step += 1;
@@ -564,7 +666,7 @@ impl Trainer {
             message: m,
         };
         std::fs::create_dir_all(dir).map_err(|x| e("", x.to_string()))?;
-        self.model()
+        self.net()
             .clone()
             .save_file(dir.join("model"))
             .map_err(|x| e("model", x.to_string()))?;
@@ -602,12 +704,12 @@ impl Trainer {
             ));
         }
         let mut tr = Trainer::new(cfg, episodes);
-        let model = tr
-            .model()
+        let net = tr
+            .net()
             .clone()
             .try_load_file(dir.join("model"))
             .map_err(|x| e(&dir.join("model"), x.to_string()))?;
-        tr.set_model(model);
+        tr.net = Some(net);
         let optim = std::mem::replace(&mut tr.optim, AdamWConfig::new().init());
         tr.optim = optim
             .load(dir.join("optim"))
@@ -707,5 +809,69 @@ mod tests {
             e.to_string().contains("different training configuration"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn target_aux_loss_falls_and_stays_out_of_the_policy() {
+        let _serial = crate::serial_test();
+        // The synthetic target is the corner the instruction names ((±0.7, ∓0.7)), so a read-out
+        // that predicts their mean (0, 0) is stuck at 0.49: falling below half of the start means
+        // the actor's state carries which corner is meant.
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 8, 16, 1);
+        let mut cfg = TrainConfig::new(spec.clone(), 150, 7);
+        cfg.batch = 4;
+        cfg.segment_frames = 8;
+        cfg.lr = 3e-3;
+        let plain_cfg = cfg.clone();
+        cfg.loss_weights.target_aux = 1.0;
+        cfg.validate().unwrap();
+        let mut plain = Trainer::new(plain_cfg, &eps);
+        assert!(plain.net().aux.is_none());
+        let plain_first = plain.step(&eps);
+        // With the weight at 0 (the default) nothing is computed.
+        assert_eq!(plain_first.aux, 0.0);
+        let mut tr = Trainer::new(cfg.clone(), &eps);
+        assert!(tr.net().aux.is_some());
+        let rows: Vec<LogRow> = (0..150).map(|_| tr.step(&eps)).collect();
+        // Adding the heads leaves the policy's initial weights as they were: the first step, on
+        // the same batch, has the same policy losses to the bit.
+        assert_eq!(
+            (rows[0].action_mse, rows[0].dynamics),
+            (plain_first.action_mse, plain_first.dynamics)
+        );
+        let aux: Vec<f32> = rows.iter().map(|r| r.aux).collect();
+        let (first, last) = (mean(&aux[..10]), mean(&aux[140..]));
+        assert!(first > 0.2, "start {first}");
+        assert!(last < 0.5 * first, "target aux loss {first} → {last}");
+        // model.safetensors holds the policy alone: it loads back into the spec's architecture.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        crate::files::save_model(tr.model(), &path).unwrap();
+        crate::files::load_model(&spec, &path, &Device::flex()).unwrap();
+    }
+
+    #[test]
+    fn hidden_positions_are_masked_and_weights_validated() {
+        let (v, m) = visible_xy(&[0.5, -0.25, f32::NAN, f32::NAN, 0.1, f32::NAN]);
+        assert_eq!(v, vec![0.5, -0.25, 0.0, 0.0, 0.1, 0.0]);
+        assert_eq!(m, vec![1.0, 0.0, 0.0]);
+        let mut cfg = TrainConfig::new(tiny_spec(), 10, 0);
+        cfg.loss_weights.blocks_aux = -1.0;
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .contains("loss_weights.blocks_aux"),
+            "negative weight refused by name"
+        );
+        cfg.loss_weights.blocks_aux = f32::NAN;
+        assert!(cfg.validate().is_err());
+        // Loss logs written before the aux column still parse, with aux 0.
+        let old = "3,1.000000e-3,1.0000,0.5,-0.6,0.001,0.01,0.02,0.3,300.0";
+        let row = LogRow::parse(old).expect("10-column row");
+        assert_eq!((row.step, row.aux), (3, 0.0));
+        let new = LogRow { aux: 0.25, ..row };
+        assert_eq!(LogRow::parse(&new.csv()).unwrap().aux, 0.25);
+        assert!(LogRow::parse("1,2,3").is_none());
     }
 }

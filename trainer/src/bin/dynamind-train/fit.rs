@@ -119,6 +119,14 @@ pub struct FitArgs {
     /// Weight of the visual-saliency loss (eq. 5, the paper's λ).
     #[arg(long)]
     saliency_weight: Option<f32>,
+    /// Weight of the auxiliary target loss: a training-only linear read-out of the actor's state
+    /// must give the named block's image position (not in the paper; 0 = off, the default).
+    #[arg(long)]
+    target_aux_weight: Option<f32>,
+    /// Weight of the auxiliary blocks loss: a training-only linear read-out of each frame
+    /// embedding must give every block's image position (0 = off, the default).
+    #[arg(long)]
+    blocks_aux_weight: Option<f32>,
     /// Trained ticks per segment (0 = every tick).
     #[arg(long)]
     actor_ticks: Option<usize>,
@@ -214,6 +222,12 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.saliency_weight {
         cfg.loss_weights.saliency = x;
+    }
+    if let Some(x) = a.target_aux_weight {
+        cfg.loss_weights.target_aux = x;
+    }
+    if let Some(x) = a.blocks_aux_weight {
+        cfg.loss_weights.blocks_aux = x;
     }
     if let Some(n) = a.actor_ticks {
         cfg.actor_ticks = n;
