@@ -1,0 +1,115 @@
+//! Can the image encoder learn where the blocks are, on its own? Trains a fresh encoder of the
+//! default spec (or the keypoint head) plus the zero-initialised linear blocks read-out
+//! (`AuxHeads::blocks`) on the blocks-position MSE alone, and prints the mean loss every 50 steps.
+//! `frames` draws every batch's frames from random episodes and ticks; `segments` takes them as
+//! training does (`data::sample_batch`: `BATCH` segments of consecutive frames), so the two show
+//! what the batch layout alone does to learning the image → position map.
+//!
+//! `cargo run --release -p dynamind-trainer --example encoder_probe -- DATA flatten|keypoints frames|segments [STEPS] [BATCH SEGMENT]`
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::Device;
+use dynamind_firmware_config::model::EncoderHead;
+use dynamind_trainer::data::{BLOCKS_XY, Episode, load_dataset, sample_batch};
+use dynamind_trainer::losses::{masked_mse, scalar, tensor};
+use dynamind_trainer::model::{AuxHeads, DynaMind, TrainNet, default_spec};
+use dynamind_trainer::rng::Rng;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    anyhow::ensure!(
+        args.len() >= 3,
+        "usage: DATA flatten|keypoints frames|segments [STEPS] [BATCH SEGMENT]"
+    );
+    let mut spec = default_spec();
+    match args[1].as_str() {
+        "flatten" => {}
+        "keypoints" => {
+            spec.encoder_head = EncoderHead::SpatialSoftmax;
+            spec.conv_channels = heapless::Vec::from_slice(&[16, 32, 32]).expect("3 ≤ 8");
+            spec.conv_strides = heapless::Vec::from_slice(&[2, 2, 1]).expect("3 ≤ 8");
+        }
+        other => anyhow::bail!("encoder `{other}`: flatten or keypoints"),
+    }
+    let segments = match args[2].as_str() {
+        "frames" => false,
+        "segments" => true,
+        other => anyhow::bail!("batch layout `{other}`: frames or segments"),
+    };
+    let steps: usize = args.get(3).map_or(Ok(300), |s| s.parse())?;
+    let b: usize = args.get(4).map_or(Ok(8), |s| s.parse())?;
+    let t: usize = args.get(5).map_or(Ok(32), |s| s.parse())?;
+    let eps = load_dataset(std::path::Path::new(&args[0]), &spec)?;
+    let (h, w) = (
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    let px = 3 * h * w;
+    let n = b * t;
+    let dev = Device::flex().autodiff();
+    let mut net = TrainNet {
+        model: DynaMind::new(&spec, &dev, 0),
+        aux: Some(AuxHeads::new(&spec, &dev)),
+    };
+    let mut opt = AdamWConfig::new().init();
+    let mut rng = Rng::new(1);
+    let qs = vec![vec![0.0; usize::from(spec.embed_dim)]; eps.len()];
+    let k = BLOCKS_XY / 2;
+    let mut acc = 0.0;
+    for step in 0..steps {
+        let (pixels, xy) = if segments {
+            let batch = sample_batch(&eps, &qs, &spec, b, t, 0.5, &mut rng);
+            (batch.pixels, batch.blocks_xy)
+        } else {
+            random_frames(&eps, n, px, &mut rng)
+        };
+        let mask: Vec<f32> = xy
+            .chunks_exact(2)
+            .map(|p| f32::from(u8::from(p[0].is_finite())))
+            .collect();
+        let xy: Vec<f32> = xy
+            .iter()
+            .map(|v| if v.is_finite() { *v } else { 0.0 })
+            .collect();
+        let e = net
+            .model
+            .encoder
+            .forward(tensor(pixels, [n, 3, h, w], &dev));
+        let heads = net.aux.as_ref().expect("built with heads");
+        let pred = heads.blocks.forward(e).reshape([n, k, 2]);
+        let loss = masked_mse(
+            pred,
+            tensor(xy, [n, k, 2], &dev),
+            tensor(mask, [n, k], &dev),
+        );
+        acc += scalar(&loss);
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = opt.step(1e-3, net, grads);
+        if (step + 1) % 50 == 0 {
+            println!(
+                "{} {} step {}: blocks MSE {:.4}",
+                args[1],
+                args[2],
+                step + 1,
+                acc / 50.0
+            );
+            acc = 0.0;
+        }
+    }
+    Ok(())
+}
+
+/// `n` frames from random episodes and ticks, as pixels and their blocks positions.
+fn random_frames(eps: &[Episode], n: usize, px: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+    let (mut pixels, mut xy) = (
+        Vec::with_capacity(n * px),
+        Vec::with_capacity(n * BLOCKS_XY),
+    );
+    for _ in 0..n {
+        let e = &eps[rng.below(eps.len())];
+        let i = rng.below(e.steps);
+        pixels.extend(e.frames[i * px..(i + 1) * px].iter().map(|&p| f32::from(p)));
+        xy.extend_from_slice(&e.blocks_xy[i * BLOCKS_XY..(i + 1) * BLOCKS_XY]);
+    }
+    (pixels, xy)
+}
