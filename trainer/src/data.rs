@@ -404,7 +404,8 @@ mod tests {
     #[test]
     fn centroids_are_where_the_sim_put_the_blocks() {
         // Render real sim worlds and compare each block's centroid with its position (the camera
-        // maps x → x·w, y → (1 − y)·h); a block the arm covers must still be found or be NaN.
+        // maps x → x·w, y → (1 − y)·h). Every block shows some pixels in these worlds; one the
+        // arm covers in part is found but its centroid shifts, so only clear ones are compared.
         use dynamind_sim::camera::Camera;
         use dynamind_sim::world::World;
         let cam = Camera::new(64, 64);

@@ -1,8 +1,7 @@
 //! The training configuration, the loss of one batch, and the optimisation loop with CSV logging
 //! and checkpoints.
 
-use crate::data::BLOCKS_XY;
-use crate::data::{Batch, Episode, embed_instruction, sample_batch};
+use crate::data::{BLOCKS_XY, Batch, Episode, embed_instruction, sample_batch};
 use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
@@ -32,7 +31,7 @@ pub struct LossWeights {
     pub action: f32,
     /// Masked MSE of a linear read-out of the actor's frame-token state to the named block's
     /// image position (`Episode::target_xy`); 0 = off. Not in the paper: a training-only signal
-    /// for the image → target map (trainer README, lab log e16–).
+    /// for the image → target map (trainer README, lab log e16–e25).
     #[serde(default)]
     pub target_aux: f32,
     /// Masked MSE of a linear read-out of each `e_t` to every block's image position; 0 = off.
