@@ -14,6 +14,7 @@ use dynamind_trainer::data::{BLOCKS_XY, Episode, load_dataset, sample_batch};
 use dynamind_trainer::losses::{masked_mse, scalar, tensor};
 use dynamind_trainer::model::{AuxHeads, DynaMind, TrainNet, default_spec};
 use dynamind_trainer::rng::Rng;
+use dynamind_trainer::train::visible_xy;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -63,14 +64,7 @@ fn main() -> anyhow::Result<()> {
         } else {
             random_frames(&eps, n, px, &mut rng)
         };
-        let mask: Vec<f32> = xy
-            .chunks_exact(2)
-            .map(|p| f32::from(u8::from(p[0].is_finite())))
-            .collect();
-        let xy: Vec<f32> = xy
-            .iter()
-            .map(|v| if v.is_finite() { *v } else { 0.0 })
-            .collect();
+        let (xy, mask) = visible_xy(&xy);
         let e = net
             .model
             .encoder

@@ -11,15 +11,16 @@
 //! `cargo run --release -p dynamind-trainer --example teacher_forced -- RUN DATA [FIRST] [BATCHES]`
 
 use dynamind_trainer::data::{embed_instruction, load_dataset, sample_batch};
+use dynamind_trainer::files::CONFIG_FILE;
 use dynamind_trainer::rng::Rng;
-use dynamind_trainer::train::{TrainConfig, Trainer, batch_losses};
+use dynamind_trainer::train::{CHECKPOINT_DIR, TrainConfig, Trainer, batch_losses};
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     anyhow::ensure!(args.len() >= 2, "usage: RUN DATA [FIRST] [BATCHES]");
     let run = PathBuf::from(&args[0]);
-    let file = run.join("config.json");
+    let file = run.join(CONFIG_FILE);
     let cfg: TrainConfig = serde_json::from_str(&std::fs::read_to_string(&file)?)
         .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
     let seg: usize = args.get(2).map_or(Ok(cfg.segment_frames), |s| s.parse())?;
@@ -30,7 +31,7 @@ fn main() -> anyhow::Result<()> {
         .validate()
         .map_err(|e| anyhow::anyhow!("FIRST = {seg}: {e}"))?;
     let eps = load_dataset(std::path::Path::new(&args[1]), &cfg.spec)?;
-    let tr = Trainer::resume(cfg.clone(), &eps, &run.join("checkpoint"))?;
+    let tr = Trainer::resume(cfg.clone(), &eps, &run.join(CHECKPOINT_DIR))?;
     let d = usize::from(cfg.spec.embed_dim);
     let qs: Vec<Vec<f32>> = eps
         .iter()

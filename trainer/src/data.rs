@@ -35,34 +35,17 @@ pub fn centroid(frame: &[u8], h: usize, w: usize, rgb: [u8; 3]) -> Option<[f32; 
     })
 }
 
-/// [`Episode::target_xy`] and [`Episode::blocks_xy`] for `steps` frames; `named` is the colour the
-/// instruction names (the first subtask's block), if any.
-fn image_positions(
-    frames: &[u8],
-    steps: usize,
-    h: usize,
-    w: usize,
-    named: Option<Colour>,
-) -> (Vec<f32>, Vec<f32>) {
+/// [`Episode::blocks_xy`] for `steps` frames.
+fn image_positions(frames: &[u8], steps: usize, h: usize, w: usize) -> Vec<f32> {
     let px = 3 * h * w;
-    let (mut target, mut blocks) = (
-        Vec::with_capacity(2 * steps),
-        Vec::with_capacity(BLOCKS_XY * steps),
-    );
+    let mut blocks = Vec::with_capacity(BLOCKS_XY * steps);
     for k in 0..steps {
         let frame = &frames[k * px..(k + 1) * px];
         for c in Colour::ALL {
-            let xy = centroid(frame, h, w, c.rgb()).unwrap_or([f32::NAN; 2]);
-            blocks.extend_from_slice(&xy);
-            if named == Some(c) {
-                target.extend_from_slice(&xy);
-            }
-        }
-        if named.is_none() {
-            target.extend_from_slice(&[f32::NAN; 2]);
+            blocks.extend_from_slice(&centroid(frame, h, w, c.rgb()).unwrap_or([f32::NAN; 2]));
         }
     }
-    (target, blocks)
+    blocks
 }
 
 /// One demonstration held in memory.
@@ -80,12 +63,27 @@ pub struct Episode {
     pub instruction: String,
     /// Task family name (for reporting).
     pub family: String,
-    /// Per tick, the named block's position in the image (`[x, y]` in −1..1, [`centroid`]);
-    /// `NaN` where none of its pixels is visible. The auxiliary target of `LossWeights::target_aux`.
-    pub target_xy: Vec<f32>,
-    /// Per tick, every block's image position in [`Colour::ALL`] order (`5 × [x, y]`), `NaN`
-    /// where a block is hidden. The auxiliary target of `LossWeights::blocks_aux`.
+    /// Per tick, every block's image position (`[x, y]` in −1..1, [`centroid`]) in
+    /// [`Colour::ALL`] order, `NaN` where a block is hidden. The auxiliary target of
+    /// `LossWeights::blocks_aux`.
     pub blocks_xy: Vec<f32>,
+    /// Which of those blocks the instruction names (its first subtask's), if any: the slot of
+    /// [`Episode::target_xy`].
+    pub named: Option<usize>,
+}
+
+impl Episode {
+    /// The named block's image position at tick `i` (`NaN` if hidden or none is named): the
+    /// auxiliary target of `LossWeights::target_aux`.
+    pub fn target_xy(&self, i: usize) -> [f32; 2] {
+        match self.named {
+            Some(k) => {
+                let at = i * BLOCKS_XY + 2 * k;
+                [self.blocks_xy[at], self.blocks_xy[at + 1]]
+            }
+            None => [f32::NAN; 2],
+        }
+    }
 }
 
 /// Errors reading a demonstration data set.
@@ -166,12 +164,11 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
             .map_err(|e| mismatch(format!("task id: {e}")))?
             .subtasks
             .first()
-            .map(|s| s.colour);
-        let (target_xy, blocks_xy) = image_positions(&ep.frames, t, h, w, named);
+            .and_then(|s| Colour::ALL.iter().position(|&c| c == s.colour));
         out.push(Episode {
             start_joints: ep.joint_positions[..j].to_vec(),
-            target_xy,
-            blocks_xy,
+            blocks_xy: image_positions(&ep.frames, t, h, w),
+            named,
             frames: ep.frames,
             actions: ep.actions,
             steps: t,
@@ -274,9 +271,7 @@ pub fn sample_batch(
                 .targets
                 .extend_from_slice(&ep.actions[ahead * a..ahead * a + a - 1]);
             batch.targets.push(ep.actions[i * a + a - 1]);
-            batch
-                .target_xy
-                .extend_from_slice(&ep.target_xy[2 * i..2 * i + 2]);
+            batch.target_xy.extend_from_slice(&ep.target_xy(i));
             batch
                 .blocks_xy
                 .extend_from_slice(&ep.blocks_xy[BLOCKS_XY * i..BLOCKS_XY * (i + 1)]);
@@ -308,8 +303,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             };
             let mut frames = vec![0u8; steps * 3 * h * w];
             let mut actions = vec![0.0; steps * a];
-            // The auxiliary target is the corner the instruction names, in −1..1.
-            let mut target_xy = Vec::with_capacity(2 * steps);
+            // The one "block" is the corner the instruction names, in −1..1, and it is named.
+            let mut blocks_xy = vec![f32::NAN; BLOCKS_XY * steps];
             for k in 0..steps {
                 let (x, y) = pos(k);
                 let (cx, cy) = ((x * w as f32) as usize, (y * h as f32) as usize);
@@ -327,7 +322,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                     act[1] = ny;
                 }
                 act[a - 1] = if 2 * k >= steps { 1.0 } else { 0.0 };
-                target_xy.extend_from_slice(&[gx * 2.0 - 1.0, gy * 2.0 - 1.0]);
+                blocks_xy[k * BLOCKS_XY..k * BLOCKS_XY + 2]
+                    .copy_from_slice(&[gx * 2.0 - 1.0, gy * 2.0 - 1.0]);
             }
             // The square starts at (x0, y0); the "joints" are its coordinates.
             let mut start_joints = vec![0.0; a - 1];
@@ -347,8 +343,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 }
                 .into(),
                 family: "synthetic".into(),
-                target_xy,
-                blocks_xy: vec![f32::NAN; BLOCKS_XY * steps],
+                blocks_xy,
+                named: Some(0),
             }
         })
         .collect()
@@ -390,15 +386,26 @@ mod tests {
                 &b.actions[tau * a..(tau + 1) * a],
                 &ep.actions[i * a..(i + 1) * a]
             );
-            assert_eq!(
-                &b.target_xy[tau * 2..tau * 2 + 2],
-                &ep.target_xy[i * 2..i * 2 + 2]
-            );
+            assert_eq!(&b.target_xy[tau * 2..tau * 2 + 2], &ep.target_xy(i));
         }
         assert_eq!(b.blocks_xy.len(), 8 * BLOCKS_XY);
         // H = 1: the target is the tick's own action.
         let b1 = sample_batch(&eps, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
         assert_eq!(b1.targets, b1.actions);
+    }
+
+    /// An episode of one (unused) frame with these block positions.
+    fn one_frame(blocks_xy: Vec<f32>, named: Option<usize>) -> Episode {
+        Episode {
+            frames: Vec::new(),
+            actions: Vec::new(),
+            start_joints: Vec::new(),
+            steps: 1,
+            instruction: String::new(),
+            family: String::new(),
+            blocks_xy,
+            named,
+        }
     }
 
     #[test]
@@ -415,7 +422,9 @@ mod tests {
             let task = Task::from_id("reach/green").unwrap();
             let world = World::new(&dynamind_sim::default_config(), &task, seed);
             cam.render(&world, &mut img);
-            let (target, blocks) = image_positions(&img, 1, 64, 64, Some(Colour::Green));
+            let blocks = image_positions(&img, 1, 64, 64);
+            let green = Colour::ALL.iter().position(|&c| c == Colour::Green);
+            let target = one_frame(blocks.clone(), green).target_xy(0);
             for (k, b) in world.blocks().iter().enumerate() {
                 let got = &blocks[2 * (b.colour as usize)..2 * (b.colour as usize) + 2];
                 assert!(got[0].is_finite(), "seed {seed}: block {k} not found");
@@ -439,7 +448,7 @@ mod tests {
         // A colour that is not in the picture is NaN, and so is the target with no named block.
         let blank = vec![0u8; 3 * 8 * 8];
         assert_eq!(centroid(&blank, 8, 8, Colour::Red.rgb()), None);
-        let (t, _) = image_positions(&blank, 1, 8, 8, None);
+        let t = one_frame(image_positions(&blank, 1, 8, 8), None).target_xy(0);
         assert!(t.iter().all(|v| v.is_nan()));
         // Two pixels at (1, 2) and (3, 2) of an 8×8 image: mean (2, 2) → ((2.5 / 8)·2 − 1, …).
         let mut two = vec![0u8; 3 * 64];

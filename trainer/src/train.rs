@@ -230,7 +230,7 @@ pub struct Losses {
 
 /// Image positions with `NaN` for "not visible" → (values with 0 there, mask of 1 per visible
 /// `[x, y]` pair).
-fn visible_xy(xy: &[f32]) -> (Vec<f32>, Vec<f32>) {
+pub fn visible_xy(xy: &[f32]) -> (Vec<f32>, Vec<f32>) {
     let mask = xy
         .chunks_exact(2)
         .map(|p| f32::from(u8::from(p[0].is_finite() && p[1].is_finite())))
