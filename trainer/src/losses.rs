@@ -28,11 +28,14 @@ pub fn fuse(e: Tensor<4>, w: Tensor<4>) -> Tensor<3> {
     h.reshape([b, n, d])
 }
 
-/// Cosine similarity along the last axis: `a, b [B, N, D]` → `[B, N]`.
+/// Cosine similarity along the last axis: `a, b [B, N, D]` → `[B, N]`; 0 where either is the
+/// zero vector. Each squared norm is clamped to `1e-30` before its square root: `sqrt` has an
+/// infinite gradient at 0, and a window whose scores all underflow to 0 fuses to `h = 0`
+/// (eq. 2), which would turn the scorer's gradient to NaN. Above the clamp nothing changes.
 pub fn cosine(a: Tensor<3>, b: Tensor<3>) -> Tensor<2> {
     let dot = (a.clone() * b.clone()).sum_dim(2);
-    let na = a.square().sum_dim(2).sqrt();
-    let nb = b.square().sum_dim(2).sqrt();
+    let na = a.square().sum_dim(2).clamp_min(1e-30).sqrt();
+    let nb = b.square().sum_dim(2).clamp_min(1e-30).sqrt();
     let c = dot / (na * nb).clamp_min(1e-8);
     let [bb, n, _] = c.dims();
     c.reshape([bb, n])
@@ -172,6 +175,23 @@ mod tests {
         let e = tensor(vec![1., 1., 1., 1.], [1, 1, 2, 2], &dev());
         let w = tensor(vec![0., 0.], [1, 1, 2, 1], &dev());
         assert_eq!(vals(fuse(e, w)), vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn an_all_zero_window_has_a_finite_gradient() {
+        let _serial = crate::serial_test();
+        // Scores that underflowed to 0 fuse to h = 0; the consistency loss on it must give the
+        // scores a finite gradient (a NaN here once stopped a run at step 617, lab log e26).
+        let ad = Device::flex().autodiff();
+        let e = tensor(vec![1., 2., 3., 4.], [1, 1, 2, 2], &ad);
+        let w = tensor(vec![0., 0.], [1, 1, 2, 1], &ad).require_grad();
+        let q = tensor(vec![1., 0.], [1, 2], &ad);
+        let m = tensor(vec![1.], [1, 1], &ad);
+        let l = consistency_loss(fuse(e, w.clone()), q, m, SeqReduce::MeanCosine);
+        assert_eq!(scalar(&l), 0.0, "cosine with the zero vector is 0");
+        let g = w.grad(&l.backward()).expect("scores get a gradient");
+        let g = g.to_data().try_to_vec::<f32>().unwrap();
+        assert!(g.iter().all(|v| v.is_finite()), "gradient {g:?}");
     }
 
     #[test]
