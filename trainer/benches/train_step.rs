@@ -21,7 +21,7 @@ fn bench(c: &mut Criterion) {
     let model = DynaMind::new(&spec, &dev, 0);
     let q = embed_instruction(&eps[0].instruction, 128);
     let px = 3 * 64 * 64;
-    let starts = [eps[0].start_joints.clone()];
+    let starts = [eps[0].start_joints().to_vec()];
     let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &starts, &dev, 0);
     let mut t = 0;
     g.bench_function("inference_tick_batch1", |b| {

@@ -10,7 +10,7 @@
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
 use dynamind_firmware_config::model::EncoderHead;
-use dynamind_trainer::data::{BLOCKS_XY, Episode, load_dataset, sample_batch};
+use dynamind_trainer::data::{BLOCKS_XY, load_dataset, sample_batch, sample_frames};
 use dynamind_trainer::losses::{masked_mse, scalar, tensor};
 use dynamind_trainer::model::{AuxHeads, DynaMind, TrainNet, default_spec};
 use dynamind_trainer::rng::Rng;
@@ -45,12 +45,11 @@ fn main() -> anyhow::Result<()> {
         usize::from(spec.image_height),
         usize::from(spec.image_width),
     );
-    let px = 3 * h * w;
     let n = b * t;
     let dev = Device::flex().autodiff();
     let mut net = TrainNet {
         model: DynaMind::new(&spec, &dev, 0),
-        aux: Some(AuxHeads::new(&spec, &dev)),
+        aux: Some(AuxHeads::new(&spec, false, &dev)),
     };
     let mut opt = AdamWConfig::new().init();
     let mut rng = Rng::new(1);
@@ -62,7 +61,8 @@ fn main() -> anyhow::Result<()> {
             let batch = sample_batch(&eps, &qs, &spec, b, t, 0.5, &mut rng);
             (batch.pixels, batch.blocks_xy)
         } else {
-            random_frames(&eps, n, px, &mut rng)
+            let f = sample_frames(&eps, &spec, n, &mut rng);
+            (f.pixels, f.blocks_xy)
         };
         let (xy, mask) = visible_xy(&xy);
         let e = net
@@ -91,19 +91,4 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// `n` frames from random episodes and ticks, as pixels and their blocks positions.
-fn random_frames(eps: &[Episode], n: usize, px: usize, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
-    let (mut pixels, mut xy) = (
-        Vec::with_capacity(n * px),
-        Vec::with_capacity(n * BLOCKS_XY),
-    );
-    for _ in 0..n {
-        let e = &eps[rng.below(eps.len())];
-        let i = rng.below(e.steps);
-        pixels.extend(e.frames[i * px..(i + 1) * px].iter().map(|&p| f32::from(p)));
-        xy.extend_from_slice(&e.blocks_xy[i * BLOCKS_XY..(i + 1) * BLOCKS_XY]);
-    }
-    (pixels, xy)
 }

@@ -41,11 +41,11 @@ fn main() -> anyhow::Result<()> {
             &model,
             &spec,
             std::slice::from_ref(&q),
-            std::slice::from_ref(&ep.start_joints),
+            &[ep.start_joints().to_vec()],
             &dev,
             0,
         );
-        let mut prev = ep.start_joints.clone();
+        let mut prev = ep.start_joints().to_vec();
         for t in 0..ep.steps {
             let rec = st.step(&ep.frames[t * px..(t + 1) * px]).remove(0);
             let want = &ep.actions[t * a..(t + 1) * a];

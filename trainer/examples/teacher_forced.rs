@@ -6,7 +6,8 @@
 //! the arm has not moved yet and only the image and the instruction say where to go.
 //!
 //! Reads the run's `checkpoint/` (it holds the auxiliary heads, which `model.safetensors` does
-//! not). `baseline` is the target auxiliary MSE of always answering the mean position.
+//! not). `target read-out` is the unweighted MSE of the target head alone (the frame read-outs
+//! are left out); `baseline` is the MSE of always answering the mean position.
 //!
 //! `cargo run --release -p dynamind-trainer --example teacher_forced -- RUN DATA [FIRST] [BATCHES]`
 
@@ -37,11 +38,16 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|e| embed_instruction(&e.instruction, d))
         .collect();
+    // Only the target read-out, unweighted, goes into `aux`.
+    let mut probe = cfg.clone();
+    let lw = &mut probe.loss_weights;
+    lw.target_aux = f32::from(u8::from(lw.target_aux > 0.0));
+    (lw.blocks_aux, lw.joints_aux) = (0.0, 0.0);
     let mut rng = Rng::new(99);
     let (mut mse, mut aux, mut xy) = (0.0f64, 0.0f64, Vec::new());
     for _ in 0..batches {
         let b = sample_batch(&eps, &qs, &cfg.spec, cfg.batch, seg, 1.0, &mut rng);
-        let l = batch_losses(tr.net(), &b, &cfg, cfg.steps, &mut rng, &tr.device);
+        let l = batch_losses(tr.net(), &b, &probe, cfg.steps, &mut rng, &tr.device);
         mse += f64::from(l.action_mse);
         aux += f64::from(l.aux);
         xy.extend(
@@ -61,14 +67,12 @@ fn main() -> anyhow::Result<()> {
         / n;
     let k = batches as f64;
     println!(
-        "{} on {}, first {seg} ticks of each episode: action MSE {:.4} rad², weighted aux {:.4} \
-         (target weight {}, blocks weight {}; baseline {:.4})",
+        "{} on {}, first {seg} ticks of each episode: action MSE {:.4} rad², target read-out \
+         MSE {:.4} (baseline {:.4})",
         run.display(),
         args[1],
         mse / k,
         aux / k,
-        cfg.loss_weights.target_aux,
-        cfg.loss_weights.blocks_aux,
         baseline
     );
     Ok(())

@@ -55,8 +55,9 @@ pub struct Episode {
     pub frames: Vec<u8>,
     /// f32 `[T, A]`: joint targets (rad) then gripper (1.0 / 0.0).
     pub actions: Vec<f32>,
-    /// Measured joint positions (rad) at the first tick: where the joint commands start from.
-    pub start_joints: Vec<f32>,
+    /// f32 `[T, J]`: measured joint positions (rad) when each frame was taken. The first row is
+    /// where the joint commands start from; all rows are the target of `LossWeights::joints_aux`.
+    pub joints: Vec<f32>,
     /// Ticks `T`.
     pub steps: usize,
     /// The instruction text.
@@ -73,6 +74,11 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// Measured joint positions at the first tick (where the joint commands start from).
+    pub fn start_joints(&self) -> &[f32] {
+        &self.joints[..self.joints.len() / self.steps.max(1)]
+    }
+
     /// The named block's image position at tick `i` (`NaN` if hidden or none is named): the
     /// auxiliary target of `LossWeights::target_aux`.
     pub fn target_xy(&self, i: usize) -> [f32; 2] {
@@ -166,9 +172,9 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
             .first()
             .and_then(|s| Colour::ALL.iter().position(|&c| c == s.colour));
         out.push(Episode {
-            start_joints: ep.joint_positions[..j].to_vec(),
             blocks_xy: image_positions(&ep.frames, t, h, w),
             named,
+            joints: ep.joint_positions,
             frames: ep.frames,
             actions: ep.actions,
             steps: t,
@@ -216,6 +222,8 @@ pub struct Batch {
     pub target_xy: Vec<f32>,
     /// `[B, T, BLOCKS_XY]` from [`Episode::blocks_xy`].
     pub blocks_xy: Vec<f32>,
+    /// `[B, T, J]` from [`Episode::joints`].
+    pub joints: Vec<f32>,
 }
 
 /// Cut a batch of `b` segments of `t` frames from `episodes`.
@@ -244,6 +252,7 @@ pub fn sample_batch(
         at_start: Vec::with_capacity(b),
         target_xy: Vec::with_capacity(b * t * 2),
         blocks_xy: Vec::with_capacity(b * t * BLOCKS_XY),
+        joints: Vec::with_capacity(b * t * (a - 1)),
     };
     for _ in 0..b {
         let ei = rng.below(episodes.len());
@@ -275,11 +284,51 @@ pub fn sample_batch(
             batch
                 .blocks_xy
                 .extend_from_slice(&ep.blocks_xy[BLOCKS_XY * i..BLOCKS_XY * (i + 1)]);
+            batch
+                .joints
+                .extend_from_slice(&ep.joints[i * (a - 1)..(i + 1) * (a - 1)]);
         }
         batch.q.extend_from_slice(&qs[ei]);
         batch.at_start.push(start == 0);
     }
     batch
+}
+
+/// `n` single frames from random episodes and ticks, for training the encoder on its own
+/// (`TrainConfig::encoder_pretrain_steps`): pixels as f32 0..=255 `[n, 3, H, W]`, every block's
+/// position `[n, BLOCKS_XY]` and the joint positions `[n, J]`.
+pub fn sample_frames(episodes: &[Episode], spec: &ModelSpec, n: usize, rng: &mut Rng) -> Frames {
+    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let j = spec.action_dim() - 1;
+    let mut out = Frames {
+        pixels: Vec::with_capacity(n * px),
+        blocks_xy: Vec::with_capacity(n * BLOCKS_XY),
+        joints: Vec::with_capacity(n * j),
+    };
+    for _ in 0..n {
+        let ep = &episodes[rng.below(episodes.len())];
+        let i = rng.below(ep.steps);
+        out.pixels.extend(
+            ep.frames[i * px..(i + 1) * px]
+                .iter()
+                .map(|&p| f32::from(p)),
+        );
+        out.blocks_xy
+            .extend_from_slice(&ep.blocks_xy[i * BLOCKS_XY..(i + 1) * BLOCKS_XY]);
+        out.joints.extend_from_slice(&ep.joints[i * j..(i + 1) * j]);
+    }
+    out
+}
+
+/// Single frames with what is known about them ([`sample_frames`]).
+#[derive(Debug, Clone)]
+pub struct Frames {
+    /// Pixels as f32 0..=255, `[n, 3, H, W]`.
+    pub pixels: Vec<f32>,
+    /// `[n, BLOCKS_XY]`, `NaN` where hidden.
+    pub blocks_xy: Vec<f32>,
+    /// `[n, J]`.
+    pub joints: Vec<f32>,
 }
 
 /// A synthetic task family for tests: a bright square moves toward one of two corners named by
@@ -305,8 +354,14 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             let mut actions = vec![0.0; steps * a];
             // The one "block" is the corner the instruction names, in −1..1, and it is named.
             let mut blocks_xy = vec![f32::NAN; BLOCKS_XY * steps];
+            // The "joints" are the square's coordinates.
+            let mut joints = vec![0.0; steps * (a - 1)];
             for k in 0..steps {
                 let (x, y) = pos(k);
+                joints[k * (a - 1)] = x;
+                if a > 2 {
+                    joints[k * (a - 1) + 1] = y;
+                }
                 let (cx, cy) = ((x * w as f32) as usize, (y * h as f32) as usize);
                 let img = &mut frames[k * 3 * h * w..(k + 1) * 3 * h * w];
                 for yy in cy.saturating_sub(3)..(cy + 3).min(h) {
@@ -325,16 +380,10 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 blocks_xy[k * BLOCKS_XY..k * BLOCKS_XY + 2]
                     .copy_from_slice(&[gx * 2.0 - 1.0, gy * 2.0 - 1.0]);
             }
-            // The square starts at (x0, y0); the "joints" are its coordinates.
-            let mut start_joints = vec![0.0; a - 1];
-            start_joints[0] = x0;
-            if a > 2 {
-                start_joints[1] = y0;
-            }
             Episode {
                 frames,
                 actions,
-                start_joints,
+                joints,
                 steps,
                 instruction: if right {
                     "reach the right zone"
@@ -387,7 +436,13 @@ mod tests {
                 &ep.actions[i * a..(i + 1) * a]
             );
             assert_eq!(&b.target_xy[tau * 2..tau * 2 + 2], &ep.target_xy(i));
+            assert_eq!(
+                &b.joints[tau * (a - 1)..(tau + 1) * (a - 1)],
+                &ep.joints[i * (a - 1)..(i + 1) * (a - 1)],
+                "joints at tick {tau}"
+            );
         }
+        assert_eq!(ep.start_joints(), &ep.joints[..a - 1]);
         assert_eq!(b.blocks_xy.len(), 8 * BLOCKS_XY);
         // H = 1: the target is the tick's own action.
         let b1 = sample_batch(&eps, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
@@ -399,7 +454,7 @@ mod tests {
         Episode {
             frames: Vec::new(),
             actions: Vec::new(),
-            start_joints: Vec::new(),
+            joints: Vec::new(),
             steps: 1,
             instruction: String::new(),
             family: String::new(),

@@ -333,7 +333,7 @@ mod tests {
         let model = DynaMind::new(&spec, &dev, 3);
         let ep = &synthetic_episodes(&spec, 1, 4, 2)[0];
         let q = embed_instruction(&ep.instruction, 16);
-        let start = ep.start_joints.clone();
+        let start = ep.start_joints().to_vec();
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let px = 3 * 32 * 32;
         st.step(&ep.frames[..px]);
@@ -359,7 +359,7 @@ mod tests {
         let model = DynaMind::new(&spec, &dev, 9);
         let ep = &synthetic_episodes(&spec, 1, 12, 4)[0];
         let q = embed_instruction(&ep.instruction, d);
-        let start = ep.start_joints.clone();
+        let start = ep.start_joints().to_vec();
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let px = 3 * 32 * 32;
         let recs: Vec<TickRecord> = (0..ep.steps)
@@ -425,7 +425,7 @@ mod tests {
                 &format!("action at tick {t}"),
             );
             let last = if t == 0 {
-                &ep.start_joints[..]
+                ep.start_joints()
             } else {
                 &recs[t - 1].command[..a - 1]
             };

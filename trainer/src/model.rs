@@ -385,6 +385,9 @@ pub struct AuxHeads {
     pub target: Linear,
     /// Frame embedding `e_t` → every block's image position (`data::BLOCKS_XY` values).
     pub blocks: Linear,
+    /// Frame embedding `e_t` → the arm's measured joint positions (`J` values); present only
+    /// when `LossWeights::joints_aux` is on, so checkpoints written before it existed still load.
+    pub joints: Option<Linear>,
 }
 
 impl AuxHeads {
@@ -392,7 +395,7 @@ impl AuxHeads {
     /// the device RNG that [`DynaMind::new`] seeded; zeros draw nothing, so adding the heads
     /// leaves the policy's initial weights exactly as without them (a linear read-out learns
     /// from zero: its weight gradient is the input times the error).
-    pub fn new(spec: &ModelSpec, device: &Device) -> Self {
+    pub fn new(spec: &ModelSpec, with_joints: bool, device: &Device) -> Self {
         let d = usize::from(spec.embed_dim);
         let zeros = |n| {
             LinearConfig::new(d, n)
@@ -402,6 +405,7 @@ impl AuxHeads {
         AuxHeads {
             target: zeros(2),
             blocks: zeros(crate::data::BLOCKS_XY),
+            joints: with_joints.then(|| zeros(spec.action_dim() - 1)),
         }
     }
 }
@@ -411,7 +415,7 @@ impl AuxHeads {
 pub struct TrainNet {
     /// The policy (CONTRACTS §2).
     pub model: DynaMind,
-    /// Present when `target_aux` or `blocks_aux` is positive.
+    /// Present when an auxiliary loss weight is positive (`LossWeights::has_aux`).
     pub aux: Option<AuxHeads>,
 }
 

@@ -1,7 +1,7 @@
 //! The training configuration, the loss of one batch, and the optimisation loop with CSV logging
 //! and checkpoints.
 
-use crate::data::{BLOCKS_XY, Batch, Episode, embed_instruction, sample_batch};
+use crate::data::{BLOCKS_XY, Batch, Episode, embed_instruction, sample_batch, sample_frames};
 use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
@@ -37,12 +37,21 @@ pub struct LossWeights {
     /// Masked MSE of a linear read-out of each `e_t` to every block's image position; 0 = off.
     #[serde(default)]
     pub blocks_aux: f32,
+    /// MSE of a linear read-out of each `e_t` to the arm's measured joint positions (rad); 0 = off.
+    #[serde(default)]
+    pub joints_aux: f32,
 }
 
 impl LossWeights {
     /// Whether any auxiliary head is trained.
     pub fn has_aux(&self) -> bool {
-        self.target_aux > 0.0 || self.blocks_aux > 0.0
+        self.target_aux > 0.0 || self.frame_aux()
+    }
+
+    /// Whether a read-out of the frame embedding `e_t` is trained (what encoder pre-training
+    /// trains on).
+    pub fn frame_aux(&self) -> bool {
+        self.blocks_aux > 0.0 || self.joints_aux > 0.0
     }
 }
 
@@ -113,6 +122,27 @@ pub struct TrainConfig {
     /// Standard deviation (rad) of Gaussian noise on the joint targets of the action history.
     #[serde(default)]
     pub action_noise_rad: f32,
+    /// Factor on the gradient the policy losses (consistency, saliency, dynamics, action, target
+    /// read-out) send into the image encoder: 1 = end to end, 0 = the encoder learns only from
+    /// the frame read-outs (`blocks_aux`, `joints_aux`). The forward pass is unchanged.
+    #[serde(default = "one")]
+    pub encoder_grad_scale: f32,
+    /// Steps of training the encoder alone on the frame read-outs before the policy, on single
+    /// frames drawn from random episodes and ticks (0 = none). A fresh run does them first; they
+    /// are not counted in `steps` and not logged in the loss CSV (`pretrain.csv`).
+    #[serde(default)]
+    pub encoder_pretrain_steps: usize,
+    /// Frames per encoder pre-training step.
+    #[serde(default = "default_pretrain_frames")]
+    pub encoder_pretrain_frames: usize,
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+fn default_pretrain_frames() -> usize {
+    256
 }
 
 impl TrainConfig {
@@ -138,6 +168,7 @@ impl TrainConfig {
                 action: 1.0,
                 target_aux: 0.0,
                 blocks_aux: 0.0,
+                joints_aux: 0.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
             detach_dynamics: false,
@@ -149,6 +180,9 @@ impl TrainConfig {
             checkpoint_every: 200,
             action_dropout: 0.5,
             action_noise_rad: 0.1,
+            encoder_grad_scale: 1.0,
+            encoder_pretrain_steps: 0,
+            encoder_pretrain_frames: default_pretrain_frames(),
         }
     }
 
@@ -181,6 +215,8 @@ impl TrainConfig {
             ("loss_weights.action", lw.action),
             ("loss_weights.target_aux", lw.target_aux),
             ("loss_weights.blocks_aux", lw.blocks_aux),
+            ("loss_weights.joints_aux", lw.joints_aux),
+            ("encoder_grad_scale", self.encoder_grad_scale),
         ] {
             if !(x >= 0.0 && x.is_finite()) {
                 return Err(format!("{name} = {x}: must be finite and ≥ 0"));
@@ -195,6 +231,16 @@ impl TrainConfig {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("{name} = {p}: must be in [0, 1]"));
             }
+        }
+        if self.encoder_pretrain_steps > 0 && !lw.frame_aux() {
+            return Err(format!(
+                "encoder_pretrain_steps = {}: pre-training trains the frame read-outs; \
+                 set loss_weights.blocks_aux or loss_weights.joints_aux above 0",
+                self.encoder_pretrain_steps
+            ));
+        }
+        if self.encoder_pretrain_steps > 0 && self.encoder_pretrain_frames == 0 {
+            return Err("encoder_pretrain_frames = 0: must be positive".into());
         }
         Ok(())
     }
@@ -266,7 +312,9 @@ pub fn batch_losses(
 
     // Frames → embeddings and scores (eq. 1).
     let pixels = tensor(batch.pixels.clone(), [b * t, 3, hh, ww], device);
-    let e = model.encoder.forward(pixels); // [B·T, D]
+    let e_raw = model.encoder.forward(pixels); // [B·T, D]
+    // What the policy sees: the same values, its gradient into the encoder scaled.
+    let e = scale_grad(e_raw.clone(), cfg.encoder_grad_scale);
     let w = match s.weighting {
         Weighting::Learned => model.scorer.forward(e.clone()),
         Weighting::Equal => Tensor::ones([b * t, 1], device),
@@ -387,23 +435,18 @@ pub fn batch_losses(
         });
     }
     let lw = &cfg.loss_weights;
-    let mut l_aux = zero();
-    if let (Some(aux), true) = (&net.aux, lw.blocks_aux > 0.0) {
-        // Every frame's embedding → every block's image position.
-        let (vals, mut mask) = visible_xy(&batch.blocks_xy);
-        let k = BLOCKS_XY / 2;
-        for (i, m) in mask.iter_mut().enumerate() {
-            *m *= f32::from(u8::from(batch.valid[i / k]));
-        }
-        let pred = aux.blocks.forward(e.clone()).reshape([b * t, k, 2]);
-        l_aux = l_aux
-            + masked_mse(
-                pred,
-                tensor(vals, [b * t, k, 2], device),
-                tensor(mask, [b * t, k], device),
-            )
-            .mul_scalar(lw.blocks_aux);
-    }
+    let mut l_aux = match &net.aux {
+        Some(aux) if lw.frame_aux() => frame_aux_loss(
+            aux,
+            e_raw,
+            &batch.blocks_xy,
+            &batch.joints,
+            &batch.valid,
+            lw,
+            device,
+        ),
+        _ => zero(),
+    };
     let (l_mse, l_bce) = if m == 0 {
         (zero(), zero())
     } else {
@@ -469,6 +512,61 @@ pub fn batch_losses(
         action_bce: scalar(&l_bce),
         aux: scalar(&l_aux),
     }
+}
+
+/// `x` in the forward pass; its gradient times `s` in the backward pass (`s = 1`: `x` itself,
+/// `s = 0`: detached).
+pub fn scale_grad<const N: usize>(x: Tensor<N>, s: f32) -> Tensor<N> {
+    if s == 1.0 {
+        x
+    } else if s == 0.0 {
+        x.detach()
+    } else {
+        x.clone().mul_scalar(s) + x.detach().mul_scalar(1.0 - s)
+    }
+}
+
+/// The weighted frame read-out losses on embeddings `e [N, D]`: every block's image position
+/// (`blocks_xy [N, BLOCKS_XY]`, `NaN` = hidden) and the joint positions (`joints [N, J]`), over
+/// the frames with `valid[i]`. A weight of 0 (or a missing joints head) computes nothing.
+pub fn frame_aux_loss(
+    aux: &AuxHeads,
+    e: Tensor<2>,
+    blocks_xy: &[f32],
+    joints: &[f32],
+    valid: &[bool],
+    lw: &LossWeights,
+    device: &Device,
+) -> Tensor<1> {
+    let n = valid.len();
+    let mut l = Tensor::<1>::zeros([1], device);
+    if lw.blocks_aux > 0.0 {
+        let (vals, mut mask) = visible_xy(blocks_xy);
+        let k = BLOCKS_XY / 2;
+        for (i, m) in mask.iter_mut().enumerate() {
+            *m *= f32::from(u8::from(valid[i / k]));
+        }
+        let pred = aux.blocks.forward(e.clone()).reshape([n, k, 2]);
+        l = l + masked_mse(
+            pred,
+            tensor(vals, [n, k, 2], device),
+            tensor(mask, [n, k], device),
+        )
+        .mul_scalar(lw.blocks_aux);
+    }
+    if let (Some(head), true) = (&aux.joints, lw.joints_aux > 0.0) {
+        let j = joints.len() / n.max(1);
+        let mask: Vec<f32> = valid.iter().map(|&v| f32::from(u8::from(v))).collect();
+        // One masked row per frame: the mean over its joints.
+        let pred = head.forward(e).reshape([n, 1, j]);
+        l = l + masked_mse(
+            pred,
+            tensor(joints.to_vec(), [n, 1, j], device),
+            tensor(mask, [n, 1], device),
+        )
+        .mul_scalar(lw.joints_aux);
+    }
+    l
 }
 
 /// One row of the loss log.
@@ -575,7 +673,7 @@ impl Trainer {
             aux: cfg
                 .loss_weights
                 .has_aux()
-                .then(|| AuxHeads::new(&cfg.spec, &device)),
+                .then(|| AuxHeads::new(&cfg.spec, cfg.loss_weights.joints_aux > 0.0, &device)),
         };
         let optim = AdamWConfig::new()
             .with_weight_decay(cfg.weight_decay)
@@ -605,6 +703,50 @@ impl Trainer {
     /// The model with its auxiliary heads.
     pub fn net(&self) -> &TrainNet {
         self.net.as_ref().expect("model present between steps")
+    }
+
+    /// Train the encoder and the frame read-outs alone (`TrainConfig::encoder_pretrain_steps`
+    /// steps of `encoder_pretrain_frames` random single frames, constant `lr`, its own AdamW and
+    /// sampling stream so the policy steps that follow draw the same batches as without it).
+    /// Calls `on_step(step, loss)` after each step. A fresh run calls this before its first step.
+    pub fn pretrain_encoder(&mut self, episodes: &[Episode], mut on_step: impl FnMut(usize, f32)) {
+        let cfg = &self.cfg;
+        let (h, w) = (
+            usize::from(cfg.spec.image_height),
+            usize::from(cfg.spec.image_width),
+        );
+        let n = cfg.encoder_pretrain_frames;
+        let valid = vec![true; n];
+        let mut optim = AdamWConfig::new()
+            .with_weight_decay(cfg.weight_decay)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+            .init();
+        let mut rng = Rng::new(cfg.seed.wrapping_add(2));
+        for step in 0..cfg.encoder_pretrain_steps {
+            let f = sample_frames(episodes, &cfg.spec, n, &mut rng);
+            let net = self.net.take().expect("model present between steps");
+            let aux = net
+                .aux
+                .as_ref()
+                .expect("frame read-outs are on (validated)");
+            let e = net
+                .model
+                .encoder
+                .forward(tensor(f.pixels, [n, 3, h, w], &self.device));
+            let loss = frame_aux_loss(
+                aux,
+                e,
+                &f.blocks_xy,
+                &f.joints,
+                &valid,
+                &cfg.loss_weights,
+                &self.device,
+            );
+            let value = scalar(&loss);
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            self.net = Some(optim.step(cfg.lr, net, grads));
+            on_step(step, value);
+        }
     }
 
     /// Run one optimisation step; returns its log row.
@@ -872,5 +1014,124 @@ mod tests {
         let new = LogRow { aux: 0.25, ..row };
         assert_eq!(LogRow::parse(&new.csv()).unwrap().aux, 0.25);
         assert!(LogRow::parse("1,2,3").is_none());
+    }
+
+    /// The encoder's and the actor's outputs on a fixed input: which parts a step changed.
+    fn probe(tr: &Trainer, eps: &[Episode]) -> (Vec<f32>, Vec<f32>) {
+        let s = &tr.cfg.spec;
+        let (d, l, a) = (
+            usize::from(s.embed_dim),
+            usize::from(s.context),
+            s.action_dim(),
+        );
+        let (h, w) = (usize::from(s.image_height), usize::from(s.image_width));
+        let dev = &tr.device;
+        let px: Vec<f32> = eps[0].frames[..3 * h * w]
+            .iter()
+            .map(|&p| f32::from(p))
+            .collect();
+        let e = tr.model().encoder.forward(tensor(px, [1, 3, h, w], dev));
+        let act = tr.model().actor.forward(
+            Tensor::ones([1, d], dev),
+            Tensor::ones([1, l, d], dev),
+            Tensor::zeros([1, l, a], dev),
+        );
+        (host(e), host(act))
+    }
+
+    #[test]
+    fn gradient_scale_is_exact() {
+        let dev = Device::flex().autodiff();
+        for (s, want) in [(1.0, 3.0), (0.25, 0.75), (0.0, 0.0)] {
+            let x = Tensor::<1>::from_floats([1.0, -2.0], &dev).require_grad();
+            let y = scale_grad(x.clone(), s);
+            assert_eq!(
+                host(y.clone()),
+                vec![1.0, -2.0],
+                "forward unchanged at s = {s}"
+            );
+            let g = x.grad(&y.mul_scalar(3.0).sum().backward());
+            let g = g.map(|g| g.to_data().try_to_vec::<f32>().unwrap());
+            assert_eq!(g.unwrap_or(vec![0.0, 0.0]), vec![want, want], "s = {s}");
+        }
+    }
+
+    #[test]
+    fn encoder_pretraining_learns_joints_and_leaves_the_policy_alone() {
+        let _serial = crate::serial_test();
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 8, 16, 1);
+        let mut cfg = TrainConfig::new(spec, 10, 7);
+        cfg.batch = 4;
+        cfg.segment_frames = 8;
+        cfg.lr = 3e-3;
+        cfg.encoder_pretrain_steps = 80;
+        cfg.encoder_pretrain_frames = 32;
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .contains("encoder_pretrain_steps"),
+            "pre-training with no frame read-out is refused by name"
+        );
+        cfg.loss_weights.joints_aux = 1.0;
+        cfg.validate().unwrap();
+        let mut tr = Trainer::new(cfg, &eps);
+        assert!(tr.net().aux.as_ref().unwrap().joints.is_some());
+        let before = probe(&tr, &eps);
+        let rng = tr.rng.clone();
+        let mut losses = Vec::new();
+        tr.pretrain_encoder(&eps, |step, l| {
+            assert_eq!(step, losses.len());
+            losses.push(l);
+        });
+        assert_eq!(losses.len(), 80);
+        // The synthetic "joints" are the square's coordinates (0.3..0.85), so the zero-initialised
+        // read-out starts near their mean square (≈ 0.3) and must learn them from the image.
+        let (first, last) = (mean(&losses[..10]), mean(&losses[70..]));
+        assert!(first > 0.1, "start {first}");
+        assert!(last < 0.25 * first, "joints read-out {first} → {last}");
+        let after = probe(&tr, &eps);
+        assert_ne!(before.0, after.0, "the encoder trained");
+        assert_eq!(before.1, after.1, "the actor is not touched");
+        assert_eq!(tr.rng, rng, "the policy's sampling stream is not touched");
+        assert_eq!(tr.step, 0, "pre-training steps are not policy steps");
+    }
+
+    #[test]
+    fn encoder_grad_scale_zero_keeps_policy_losses_out_of_the_encoder() {
+        let _serial = crate::serial_test();
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 4, 8, 2);
+        let mut cfg = TrainConfig::new(spec, 4, 3);
+        cfg.batch = 2;
+        cfg.segment_frames = 8;
+        for (scale, joints_aux, encoder_moves) in
+            [(1.0, 0.0, true), (0.0, 0.0, false), (0.0, 1.0, true)]
+        {
+            let mut c = cfg.clone();
+            c.encoder_grad_scale = scale;
+            c.loss_weights.joints_aux = joints_aux;
+            let mut tr = Trainer::new(c, &eps);
+            let before = probe(&tr, &eps);
+            let row = tr.step(&eps);
+            let after = probe(&tr, &eps);
+            let case = format!("scale {scale}, joints aux {joints_aux}");
+            assert_eq!(before.0 != after.0, encoder_moves, "encoder, {case}");
+            assert_ne!(before.1, after.1, "the actor always trains, {case}");
+            assert_eq!(row.aux > 0.0, joints_aux > 0.0, "{case}");
+        }
+        cfg.encoder_grad_scale = -0.5;
+        assert!(cfg.validate().unwrap_err().contains("encoder_grad_scale"));
+        // A configuration written before these fields existed keeps its meaning.
+        let old: TrainConfig =
+            serde_json::from_str(include_str!("../../runs/lab/e17/config.json")).unwrap();
+        assert_eq!(
+            (
+                old.encoder_grad_scale,
+                old.encoder_pretrain_steps,
+                old.loss_weights.joints_aux
+            ),
+            (1.0, 0, 0.0)
+        );
     }
 }

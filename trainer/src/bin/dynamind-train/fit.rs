@@ -20,6 +20,8 @@ use std::path::{Path, PathBuf};
 pub const CSV_FILE: &str = "losses.csv";
 /// Loss plot file name inside a run directory.
 pub const PNG_FILE: &str = "losses.png";
+/// Encoder pre-training loss log inside a run directory (`TrainConfig::encoder_pretrain_steps`).
+pub const PRETRAIN_CSV_FILE: &str = "pretrain.csv";
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum VariantArg {
@@ -127,6 +129,17 @@ pub struct FitArgs {
     /// embedding must give every block's image position (0 = off, the default).
     #[arg(long)]
     blocks_aux_weight: Option<f32>,
+    /// Weight of the auxiliary joints loss: a training-only linear read-out of each frame
+    /// embedding must give the arm's measured joint positions (0 = off, the default).
+    #[arg(long)]
+    joints_aux_weight: Option<f32>,
+    /// Factor on the gradient the policy losses send into the image encoder (1 = end to end, the
+    /// default; 0 = the encoder learns only from the blocks/joints read-outs).
+    #[arg(long)]
+    encoder_grad_scale: Option<f32>,
+    /// Steps of training the encoder alone on the blocks/joints read-outs before the policy.
+    #[arg(long)]
+    encoder_pretrain_steps: Option<usize>,
     /// Trained ticks per segment (0 = every tick).
     #[arg(long)]
     actor_ticks: Option<usize>,
@@ -229,6 +242,15 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     if let Some(x) = a.blocks_aux_weight {
         cfg.loss_weights.blocks_aux = x;
     }
+    if let Some(x) = a.joints_aux_weight {
+        cfg.loss_weights.joints_aux = x;
+    }
+    if let Some(x) = a.encoder_grad_scale {
+        cfg.encoder_grad_scale = x;
+    }
+    if let Some(n) = a.encoder_pretrain_steps {
+        cfg.encoder_pretrain_steps = n;
+    }
     if let Some(n) = a.actor_ticks {
         cfg.actor_ticks = n;
     }
@@ -289,18 +311,37 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
     for r in &rows {
         writeln!(csv, "{}", r.csv())?;
     }
+    if trainer.step == 0 && cfg.encoder_pretrain_steps > 0 {
+        pretrain(&mut trainer, &episodes, &a.out.join(PRETRAIN_CSV_FILE))?;
+    }
     let t0 = std::time::Instant::now();
     let start = trainer.step;
     while trainer.step < cfg.steps {
         let row = trainer.step(&episodes);
+        writeln!(csv, "{}", row.csv())?;
         if !row.total.is_finite() {
+            csv.flush()?;
+            let bad: Vec<&str> = [
+                ("consistency", row.consistency),
+                ("saliency", row.saliency),
+                ("dynamics", row.dynamics),
+                ("action_mse", row.action_mse),
+                ("action_bce", row.action_bce),
+                ("aux", row.aux),
+            ]
+            .into_iter()
+            .filter(|(_, v)| !v.is_finite())
+            .map(|(n, _)| n)
+            .collect();
             bail!(
-                "step {}: the loss is not finite ({}); lower --lr",
+                "step {}: the loss is not finite ({}; not finite: {}; the row is in {}); \
+                 lower --lr",
                 row.step,
-                row.total
+                row.total,
+                bad.join(", "),
+                csv_path.display()
             );
         }
-        writeln!(csv, "{}", row.csv())?;
         progress(&row, cfg.steps, start, t0);
         rows.push(row);
         if cfg.checkpoint_every > 0 && trainer.step % cfg.checkpoint_every == 0 {
@@ -323,6 +364,39 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         (trained * cfg.batch * cfg.segment_frames) as f64 / secs.max(1e-9),
         a.out.display()
     );
+    Ok(())
+}
+
+/// Encoder pre-training of a fresh run, its loss per step written to `path` (`step,loss`).
+fn pretrain(trainer: &mut Trainer, episodes: &[Episode], path: &Path) -> anyhow::Result<()> {
+    let cfg = trainer.cfg.clone();
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+    );
+    writeln!(csv, "step,loss")?;
+    let t0 = std::time::Instant::now();
+    let mut written = Ok(());
+    let mut acc = 0.0;
+    trainer.pretrain_encoder(episodes, |step, loss| {
+        if written.is_ok() {
+            written = writeln!(csv, "{step},{loss:.6}");
+        }
+        acc += loss;
+        if (step + 1) % 50 == 0 || step + 1 == cfg.encoder_pretrain_steps {
+            eprint!(
+                "\rencoder pre-training {}/{}: read-out loss {:.4} (mean of the last steps), {:.0} s   ",
+                step + 1,
+                cfg.encoder_pretrain_steps,
+                acc / ((step % 50) + 1) as f32,
+                t0.elapsed().as_secs_f64()
+            );
+            acc = 0.0;
+        }
+    });
+    eprintln!();
+    written.with_context(|| format!("writing {}", path.display()))?;
+    csv.flush()
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
@@ -385,7 +459,7 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
             &model,
             &cfg.spec,
             std::slice::from_ref(&q),
-            std::slice::from_ref(&ep.start_joints),
+            &[ep.start_joints().to_vec()],
             &device,
             cfg.seed,
         );
@@ -394,7 +468,7 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
             .collect();
         golden.push(GoldenEpisode {
             instruction: ep.instruction.clone(),
-            start_joints: ep.start_joints.clone(),
+            start_joints: ep.start_joints().to_vec(),
             ticks: recs,
         });
     }

@@ -15,6 +15,8 @@ struct Cli {
     cmd: Cmd,
 }
 
+// Parsed once per process; boxing the larger variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Train a model on a demonstration data set and write a run directory.
