@@ -871,6 +871,17 @@ mod tests {
         v.iter().sum::<f32>() / v.len() as f32
     }
 
+    /// The tiny spec on 8 synthetic episodes of 16 ticks, 4 × 8-frame batches, lr 3e-3.
+    fn tiny_run(steps: usize) -> (TrainConfig, Vec<Episode>) {
+        let spec = tiny_spec();
+        let eps = synthetic_episodes(&spec, 8, 16, 1);
+        let mut cfg = TrainConfig::new(spec, steps, 7);
+        cfg.batch = 4;
+        cfg.segment_frames = 8;
+        cfg.lr = 3e-3;
+        (cfg, eps)
+    }
+
     #[test]
     fn hybrid_schedule_and_lr() {
         let _serial = crate::serial_test();
@@ -891,12 +902,7 @@ mod tests {
     #[test]
     fn tiny_model_loss_falls() {
         let _serial = crate::serial_test();
-        let spec = tiny_spec();
-        let eps = synthetic_episodes(&spec, 8, 16, 1);
-        let mut cfg = TrainConfig::new(spec, 60, 7);
-        cfg.batch = 4;
-        cfg.segment_frames = 8;
-        cfg.lr = 3e-3;
+        let (cfg, eps) = tiny_run(60);
         cfg.validate().unwrap();
         let mut tr = Trainer::new(cfg, &eps);
         let rows: Vec<LogRow> = (0..60).map(|_| tr.step(&eps)).collect();
@@ -958,12 +964,8 @@ mod tests {
         // The synthetic target is the corner the instruction names ((±0.7, ∓0.7)), so a read-out
         // that predicts their mean (0, 0) is stuck at 0.49: falling below half of the start means
         // the actor's state carries which corner is meant.
-        let spec = tiny_spec();
-        let eps = synthetic_episodes(&spec, 8, 16, 1);
-        let mut cfg = TrainConfig::new(spec.clone(), 150, 7);
-        cfg.batch = 4;
-        cfg.segment_frames = 8;
-        cfg.lr = 3e-3;
+        let (mut cfg, eps) = tiny_run(150);
+        let spec = cfg.spec.clone();
         let plain_cfg = cfg.clone();
         cfg.loss_weights.target_aux = 1.0;
         cfg.validate().unwrap();
@@ -1059,12 +1061,7 @@ mod tests {
     #[test]
     fn encoder_pretraining_learns_joints_and_leaves_the_policy_alone() {
         let _serial = crate::serial_test();
-        let spec = tiny_spec();
-        let eps = synthetic_episodes(&spec, 8, 16, 1);
-        let mut cfg = TrainConfig::new(spec, 10, 7);
-        cfg.batch = 4;
-        cfg.segment_frames = 8;
-        cfg.lr = 3e-3;
+        let (mut cfg, eps) = tiny_run(10);
         cfg.encoder_pretrain_steps = 80;
         cfg.encoder_pretrain_frames = 32;
         assert!(
