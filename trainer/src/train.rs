@@ -135,6 +135,10 @@ pub struct TrainConfig {
     /// Frames per encoder pre-training step.
     #[serde(default = "default_pretrain_frames")]
     pub encoder_pretrain_frames: usize,
+    /// Weight of the action loss on ticks of an episode's first window (the ticks where only
+    /// the instruction and the layout say where to go) relative to every other tick's 1.
+    #[serde(default = "one")]
+    pub first_window_action_weight: f32,
 }
 
 fn one() -> f32 {
@@ -183,6 +187,7 @@ impl TrainConfig {
             encoder_grad_scale: 1.0,
             encoder_pretrain_steps: 0,
             encoder_pretrain_frames: default_pretrain_frames(),
+            first_window_action_weight: 1.0,
         }
     }
 
@@ -217,6 +222,10 @@ impl TrainConfig {
             ("loss_weights.blocks_aux", lw.blocks_aux),
             ("loss_weights.joints_aux", lw.joints_aux),
             ("encoder_grad_scale", self.encoder_grad_scale),
+            (
+                "first_window_action_weight",
+                self.first_window_action_weight,
+            ),
         ] {
             if !(x >= 0.0 && x.is_finite()) {
                 return Err(format!("{name} = {x}: must be finite and ≥ 0"));
@@ -491,10 +500,12 @@ pub fn batch_losses(
                 .mul_scalar(lw.target_aux);
         }
         let pred = model.actor.head.forward(state);
+        let weights =
+            action_tick_weights(&ticks, &batch.at_start, c, cfg.first_window_action_weight);
         action_losses(
             pred,
             tensor(target, [m, a], device),
-            Tensor::ones([m], device),
+            tensor(weights, [m], device),
         )
     };
 
@@ -512,6 +523,21 @@ pub fn batch_losses(
         action_bce: scalar(&l_bce),
         aux: scalar(&l_aux),
     }
+}
+
+/// The action loss weight of each trained tick `(segment, tick)`: `first` for a tick of an
+/// episode's first window (its segment starts at the episode start and the tick is before `c`),
+/// 1 for every other.
+pub fn action_tick_weights(
+    ticks: &[(usize, usize)],
+    at_start: &[bool],
+    c: usize,
+    first: f32,
+) -> Vec<f32> {
+    ticks
+        .iter()
+        .map(|&(bi, tau)| if at_start[bi] && tau < c { first } else { 1.0 })
+        .collect()
 }
 
 /// `x` in the forward pass; its gradient times `s` in the backward pass (`s = 1`: `x` itself,
@@ -1042,6 +1068,27 @@ mod tests {
     }
 
     #[test]
+    fn first_window_ticks_get_their_weight() {
+        // Segment 0 starts at its episode's start, segment 1 later; C = 4.
+        let ticks = [(0, 0), (0, 3), (0, 4), (1, 0), (1, 7)];
+        let w = action_tick_weights(&ticks, &[true, false], 4, 5.0);
+        assert_eq!(w, vec![5.0, 5.0, 1.0, 1.0, 1.0]);
+        // action_losses divides by the weights' sum: a weighted mean per tick.
+        let dev = Device::flex();
+        let pred = tensor(vec![1.0, 0.0, 3.0, 0.0], [2, 2], &dev);
+        let target = tensor(vec![0.0, 0.0, 0.0, 0.0], [2, 2], &dev);
+        let (mse, _) = action_losses(pred, target, tensor(vec![3.0, 1.0], [2], &dev));
+        assert!((scalar(&mse) - (3.0 * 1.0 + 9.0) / 4.0).abs() < 1e-6);
+        let mut cfg = TrainConfig::new(tiny_spec(), 10, 0);
+        cfg.first_window_action_weight = f32::INFINITY;
+        assert!(
+            cfg.validate()
+                .unwrap_err()
+                .contains("first_window_action_weight")
+        );
+    }
+
+    #[test]
     fn gradient_scale_is_exact() {
         let dev = Device::flex().autodiff();
         for (s, want) in [(1.0, 3.0), (0.25, 0.75), (0.0, 0.0)] {
@@ -1126,9 +1173,10 @@ mod tests {
             (
                 old.encoder_grad_scale,
                 old.encoder_pretrain_steps,
-                old.loss_weights.joints_aux
+                old.loss_weights.joints_aux,
+                old.first_window_action_weight
             ),
-            (1.0, 0, 0.0)
+            (1.0, 0, 0.0, 1.0)
         );
     }
 }

@@ -140,6 +140,9 @@ pub struct FitArgs {
     /// Steps of training the encoder alone on the blocks/joints read-outs before the policy.
     #[arg(long)]
     encoder_pretrain_steps: Option<usize>,
+    /// Weight of the action loss on each episode's first-window ticks (others weigh 1).
+    #[arg(long)]
+    first_window_action_weight: Option<f32>,
     /// Trained ticks per segment (0 = every tick).
     #[arg(long)]
     actor_ticks: Option<usize>,
@@ -250,6 +253,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(n) = a.encoder_pretrain_steps {
         cfg.encoder_pretrain_steps = n;
+    }
+    if let Some(x) = a.first_window_action_weight {
+        cfg.first_window_action_weight = x;
     }
     if let Some(n) = a.actor_ticks {
         cfg.actor_ticks = n;
