@@ -10,11 +10,11 @@
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
 use dynamind_firmware_config::model::EncoderHead;
-use dynamind_trainer::data::{BLOCKS_XY, load_dataset, sample_batch, sample_frames};
-use dynamind_trainer::losses::{masked_mse, scalar, tensor};
+use dynamind_trainer::data::{load_dataset, sample_batch, sample_frames};
+use dynamind_trainer::losses::{scalar, tensor};
 use dynamind_trainer::model::{AuxHeads, DynaMind, TrainNet, default_spec};
 use dynamind_trainer::rng::Rng;
-use dynamind_trainer::train::visible_xy;
+use dynamind_trainer::train::{LossWeights, frame_aux_loss};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -54,7 +54,17 @@ fn main() -> anyhow::Result<()> {
     let mut opt = AdamWConfig::new().init();
     let mut rng = Rng::new(1);
     let qs = vec![vec![0.0; usize::from(spec.embed_dim)]; eps.len()];
-    let k = BLOCKS_XY / 2;
+    // The blocks read-out alone, as training computes it.
+    let blocks_only = LossWeights {
+        consistency: 0.0,
+        saliency: 0.0,
+        dynamics: 0.0,
+        action: 0.0,
+        target_aux: 0.0,
+        blocks_aux: 1.0,
+        joints_aux: 0.0,
+    };
+    let every_frame = vec![true; n];
     let mut acc = 0.0;
     for step in 0..steps {
         let (pixels, xy) = if segments {
@@ -64,18 +74,12 @@ fn main() -> anyhow::Result<()> {
             let f = sample_frames(&eps, &spec, n, &mut rng);
             (f.pixels, f.blocks_xy)
         };
-        let (xy, mask) = visible_xy(&xy);
         let e = net
             .model
             .encoder
             .forward(tensor(pixels, [n, 3, h, w], &dev));
         let heads = net.aux.as_ref().expect("built with heads");
-        let pred = heads.blocks.forward(e).reshape([n, k, 2]);
-        let loss = masked_mse(
-            pred,
-            tensor(xy, [n, k, 2], &dev),
-            tensor(mask, [n, k], &dev),
-        );
+        let loss = frame_aux_loss(heads, e, &xy, &[], &every_frame, &blocks_only, &dev);
         acc += scalar(&loss);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = opt.step(1e-3, net, grads);
