@@ -375,7 +375,7 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
 
 /// Encoder pre-training of a fresh run, its loss per step written to `path` (`step,loss`).
 fn pretrain(trainer: &mut Trainer, episodes: &[Episode], path: &Path) -> anyhow::Result<()> {
-    let cfg = trainer.cfg.clone();
+    let steps = trainer.cfg.encoder_pretrain_steps;
     let mut csv = std::io::BufWriter::new(
         std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
     );
@@ -388,11 +388,11 @@ fn pretrain(trainer: &mut Trainer, episodes: &[Episode], path: &Path) -> anyhow:
             written = writeln!(csv, "{step},{loss:.6}");
         }
         acc += loss;
-        if (step + 1) % 50 == 0 || step + 1 == cfg.encoder_pretrain_steps {
+        if (step + 1) % 50 == 0 || step + 1 == steps {
             eprint!(
                 "\rencoder pre-training {}/{}: read-out loss {:.4} (mean of the last steps), {:.0} s   ",
                 step + 1,
-                cfg.encoder_pretrain_steps,
+                steps,
                 acc / ((step % 50) + 1) as f32,
                 t0.elapsed().as_secs_f64()
             );
