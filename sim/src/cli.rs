@@ -56,6 +56,14 @@ enum Command {
         /// Device config (joint count, limits, rate); default: the example arm.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Recovery demonstrations: the share of episodes (0 to 1) that start with a decoy
+        /// heading for a block the instruction does not name before the expert takes over
+        /// (the decoy's ticks are marked `detour_ticks` in the index). 0: plain demonstrations.
+        #[arg(long, default_value_t = 0.0)]
+        detour_prob: f32,
+        /// Detour length in ticks, `MIN,MAX` (drawn uniformly per episode).
+        #[arg(long, value_delimiter = ',', default_values_t = [3, 12])]
+        detour_ticks: Vec<usize>,
     },
     /// Draw one recorded episode file as a PNG strip (`.png`) or a GIF animation (`.gif`).
     Render {
@@ -180,8 +188,21 @@ pub fn run() -> Result<ExitCode> {
             width,
             split,
             config,
+            detour_prob,
+            detour_ticks,
         } => {
             let fams = families(&tasks)?;
+            let [min_ticks, max_ticks] = detour_ticks[..] else {
+                bail!("--detour-ticks {detour_ticks:?}: give two numbers, MIN,MAX");
+            };
+            let detours = dataset::Detours {
+                prob: detour_prob,
+                min_ticks,
+                max_ticks,
+            };
+            detours
+                .validate()
+                .map_err(|e| anyhow::anyhow!("--detour-prob/--detour-ticks: {e}"))?;
             for (name, v) in [("--height", height), ("--width", width)] {
                 if !(8..=256).contains(&v) {
                     bail!("{name} {v} is out of range; allowed: 8 to 256");
@@ -196,7 +217,7 @@ pub fn run() -> Result<ExitCode> {
                 other => bail!("--split {other:?}: allowed: train, held-out"),
             };
             let cfg = load_config(config.as_deref())?;
-            let index = dataset::record(
+            let index = dataset::record_with_detours(
                 &out,
                 &cfg,
                 &fams,
@@ -204,6 +225,7 @@ pub fn run() -> Result<ExitCode> {
                 seed,
                 Camera::new(height, width),
                 split,
+                detours,
             )
             .with_context(|| format!("recording into {}", out.display()))?;
             let ok = index.episodes.iter().filter(|e| e.success).count();

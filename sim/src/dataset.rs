@@ -92,6 +92,67 @@ pub struct EpisodeInfo {
     pub subtasks_done: usize,
     /// The episode seed (task, layout and expert style derive from it).
     pub seed: u64,
+    /// Recovery demonstrations ([`Detours`]): the first `detour_ticks` actions are a decoy's,
+    /// heading for a block the instruction does not name, and are not to be imitated; the expert
+    /// takes over from there. 0 (the default, and absent from older files): all expert.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub detour_ticks: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+/// Recovery demonstrations: with probability `prob` an episode starts with a decoy expert
+/// heading for a block the instruction does not name, for `min_ticks..=max_ticks` ticks (drawn
+/// uniformly), before the real expert takes over from where the arm is. A policy trained on them
+/// sees states where the arm's motion points away from the named block, so only the instruction
+/// tells the way back (the decoy's own actions are marked, [`EpisodeInfo::detour_ticks`], so a
+/// trainer can leave them out of its action loss).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detours {
+    /// Probability that an episode starts with a detour (0 to 1).
+    pub prob: f32,
+    /// Shortest detour (ticks, ≥ 1).
+    pub min_ticks: usize,
+    /// Longest detour (ticks, ≥ `min_ticks`).
+    pub max_ticks: usize,
+}
+
+impl Detours {
+    /// No detours: plain expert demonstrations.
+    pub const NONE: Detours = Detours {
+        prob: 0.0,
+        min_ticks: 1,
+        max_ticks: 1,
+    };
+
+    /// Check the fields; the message names the bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.prob) {
+            return Err(format!("detour probability {} is not in 0..1", self.prob));
+        }
+        if self.min_ticks == 0 || self.max_ticks < self.min_ticks {
+            return Err(format!(
+                "detour ticks {}..{}: need 1 <= min <= max",
+                self.min_ticks, self.max_ticks
+            ));
+        }
+        Ok(())
+    }
+
+    /// The detour length of the episode with seed `ep_seed` (0: none). Draws from its own
+    /// stream, and nothing at all when `prob` is 0, so recordings without detours are unchanged.
+    pub fn ticks(&self, ep_seed: u64) -> usize {
+        if self.prob <= 0.0 {
+            return 0;
+        }
+        let mut r = Rng::new(derive_seed(ep_seed, 5));
+        if !r.chance(self.prob) {
+            return 0;
+        }
+        self.min_ticks + r.below(self.max_ticks - self.min_ticks + 1)
+    }
 }
 
 /// `index.json`.
@@ -173,16 +234,30 @@ pub enum Split {
     HeldOut,
 }
 
-/// Run the expert on one episode and record it (frames before each action).
+/// Run the expert on one episode and record it (frames before each action). With
+/// `detour_ticks > 0` a decoy ([`Expert::decoy`], toward a block the task does not name, drawn
+/// from the seed) acts for that many ticks first, and the expert continues from its last command.
 pub fn record_episode(
     cfg: &DeviceConfig,
     task: &Task,
     phrasing: usize,
     seed: u64,
     camera: Camera,
+    detour_ticks: usize,
 ) -> Episode {
     let mut world = World::new(cfg, task, derive_seed(seed, 2));
     let mut expert = Expert::new(task, derive_seed(seed, 3));
+    let mut decoy = (detour_ticks > 0)
+        .then(|| {
+            let named = world.target_block(0);
+            let others: Vec<usize> = (0..world.blocks().len())
+                .filter(|&b| Some(b) != named)
+                .collect();
+            let mut r = Rng::new(derive_seed(seed, 6));
+            let pick = *others.get(r.below(others.len().max(1)))?;
+            Some(Expert::decoy(task, derive_seed(seed, 7), pick))
+        })
+        .flatten();
     let (j, s) = (world.joint_count(), task.subtasks.len());
     let max = crate::env::max_steps(task);
     let dt_s = 1.0 / cfg.control.rate_hz.max(1) as f32;
@@ -199,6 +274,7 @@ pub fn record_episode(
             subtasks: s,
             subtasks_done: 0,
             seed,
+            detour_ticks: if decoy.is_some() { detour_ticks } else { 0 },
         },
         height: camera.height,
         width: camera.width,
@@ -217,7 +293,15 @@ pub fn record_episode(
         ep.joint_positions
             .extend_from_slice(world.joint_positions());
         ep.gripper_opening_mm.push(world.gripper_opening_mm());
-        expert.act_into(&world, &mut action);
+        match decoy.as_mut() {
+            Some(d) if ep.info.steps < detour_ticks => d.act_into(&world, &mut action),
+            Some(_) => {
+                expert.resume_from(&action[..j]);
+                decoy = None;
+                expert.act_into(&world, &mut action);
+            }
+            None => expert.act_into(&world, &mut action),
+        }
         ep.actions.extend_from_slice(&action);
         world.set_joint_targets(&action[..j]);
         world.set_gripper_closed(action[j] > 0.5);
@@ -228,6 +312,7 @@ pub fn record_episode(
     }
     ep.info.success = world.success();
     ep.info.subtasks_done = world.subtasks_done();
+    ep.info.detour_ticks = ep.info.detour_ticks.min(ep.info.steps);
     ep
 }
 
@@ -260,10 +345,41 @@ pub fn record(
     camera: Camera,
     split: Split,
 ) -> Result<Index, DatasetError> {
+    record_with_detours(
+        dir,
+        cfg,
+        families,
+        episodes,
+        seed,
+        camera,
+        split,
+        Detours::NONE,
+    )
+}
+
+/// [`record`], some episodes starting with a detour ([`Detours`]).
+#[allow(clippy::too_many_arguments)]
+pub fn record_with_detours(
+    dir: &Path,
+    cfg: &DeviceConfig,
+    families: &[TaskFamily],
+    episodes: usize,
+    seed: u64,
+    camera: Camera,
+    split: Split,
+    detours: Detours,
+) -> Result<Index, DatasetError> {
     let mut writer = Writer::create(dir, cfg.arm.joints.len(), camera)?;
     for i in 0..episodes {
         let (task, phrasing, ep_seed) = episode_plan(families, i, seed, split);
-        let ep = record_episode(cfg, &task, phrasing, ep_seed, camera);
+        let ep = record_episode(
+            cfg,
+            &task,
+            phrasing,
+            ep_seed,
+            camera,
+            detours.ticks(ep_seed),
+        );
         writer.write(ep)?;
     }
     writer.finish()
@@ -367,6 +483,11 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
         ("success", i.success.to_string()),
         ("task", i.task.clone()),
     ];
+    let mut meta = meta;
+    if i.detour_ticks > 0 {
+        // Only when there is one, so files without detours stay byte-identical to older ones.
+        meta.insert(1, ("detour_ticks", i.detour_ticks.to_string()));
+    }
     let mut header = String::from("{\"__metadata__\":{");
     for (k, (key, value)) in meta.iter().enumerate() {
         if k > 0 {
@@ -610,6 +731,10 @@ fn info_from_metadata(
         subtasks: num("subtasks")? as usize,
         subtasks_done: num("subtasks_done")? as usize,
         seed: num("seed")?,
+        detour_ticks: match meta.get("detour_ticks") {
+            None => 0,
+            Some(_) => num("detour_ticks")? as usize,
+        },
     })
 }
 
@@ -659,7 +784,7 @@ mod tests {
             assert_eq!(ep.info.task, task.id());
             assert!(ep.info.held_out && is_held_out(phrasing));
             assert!(ep.info.success, "{}", ep.info.task);
-            let again = record_episode(&cfg, &task, phrasing, seed, cam);
+            let again = record_episode(&cfg, &task, phrasing, seed, cam, 0);
             assert_eq!(ep.frames, again.frames);
             assert_eq!(ep.actions, again.actions);
             assert!(ep.subtask_flags(ep.steps() - 1).iter().all(|&f| f == 1));
@@ -674,6 +799,78 @@ mod tests {
             ds.load(5),
             Err(DatasetError::NoSuchEpisode { index: 5, count: 5 })
         ));
+    }
+
+    #[test]
+    fn detour_episodes_start_off_course_then_the_expert_recovers() {
+        let cfg = crate::default_config();
+        let (plain, detour) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let cam = Camera::new(16, 16);
+        let fams = [
+            TaskFamily::Reach,
+            TaskFamily::PickPlaceBin,
+            TaskFamily::Push,
+        ];
+        let d = Detours {
+            prob: 1.0,
+            min_ticks: 5,
+            max_ticks: 8,
+        };
+        let a = record(plain.path(), &cfg, &fams, 9, 3, cam, Split::Train).unwrap();
+        let b =
+            record_with_detours(detour.path(), &cfg, &fams, 9, 3, cam, Split::Train, d).unwrap();
+        let text = std::fs::read_to_string(plain.path().join("index.json")).unwrap();
+        assert!(
+            !text.contains("detour_ticks"),
+            "plain recordings keep the old index"
+        );
+        let ds = Dataset::open(detour.path()).unwrap();
+        for (k, (pa, de)) in a.episodes.iter().zip(&b.episodes).enumerate() {
+            assert!((5..=8).contains(&de.detour_ticks), "{de:?}");
+            assert!(pa.success && de.success, "episode {k}: the expert recovers");
+            let ep = ds.load(k).unwrap();
+            assert_eq!(ep.info, *de);
+            let solo = load_episode_file(&detour.path().join(&de.file)).unwrap();
+            assert_eq!(
+                solo.info.detour_ticks, de.detour_ticks,
+                "metadata carries it"
+            );
+            let first = Dataset::open(plain.path()).unwrap().load(k).unwrap();
+            assert_eq!(first.frame(0), ep.frame(0), "same layout");
+            let n = de.detour_ticks;
+            assert!(
+                (0..n).all(|t| ep.action(t)[3] == 0.0),
+                "the decoy keeps the gripper open"
+            );
+            assert_ne!(
+                &first.actions[..4 * n],
+                &ep.actions[..4 * n],
+                "the decoy moves elsewhere"
+            );
+            // The hand-over continues from the decoy's last command: no jump.
+            for (j, joint) in cfg.arm.joints.iter().enumerate() {
+                let jump = (ep.action(n)[j] - ep.action(n - 1)[j]).abs();
+                assert!(
+                    jump <= joint.max_step_rad,
+                    "episode {k} joint {j}: jump {jump}"
+                );
+            }
+        }
+        let mut half = 0;
+        let p = Detours { prob: 0.5, ..d };
+        for s in 0..400 {
+            assert_eq!(Detours::NONE.ticks(s), 0);
+            half += usize::from(p.ticks(s) > 0);
+        }
+        assert!((160..240).contains(&half), "{half} of 400 with p = 0.5");
+        assert!(
+            Detours { prob: 1.5, ..d }
+                .validate()
+                .unwrap_err()
+                .contains("probability")
+        );
+        let e = Detours { min_ticks: 9, ..d }.validate().unwrap_err();
+        assert!(e.contains("9..8"), "{e}");
     }
 
     #[test]

@@ -51,6 +51,9 @@ pub struct Expert {
     pause: u32,
     subtask: usize,
     phase: Phase,
+    /// `Some(block)`: a decoy that heads for this block (an index into [`World::blocks`]) with
+    /// the gripper open, whatever the task says ([`Expert::decoy`]).
+    decoy: Option<usize>,
     last: Vec<f32>,
     current: Vec<f32>,
     scratch: Vec<f32>,
@@ -76,10 +79,28 @@ impl Expert {
             rng,
             subtask: usize::MAX,
             phase: Phase::Start,
+            decoy: None,
             last: Vec::new(),
             current: Vec::new(),
             scratch: Vec::new(),
         }
+    }
+
+    /// A decoy for recovery demonstrations: it moves toward block `block` (an index into
+    /// [`World::blocks`]) as a reach would, gripper open, ignoring which block the task names.
+    pub fn decoy(task: &Task, seed: u64, block: usize) -> Expert {
+        Expert {
+            decoy: Some(block),
+            ..Expert::new(task, seed)
+        }
+    }
+
+    /// Continue from joint command `command` (rad) instead of the measured joints, e.g. the last
+    /// command a decoy sent, so the hand-over does not jump back by the arm's tracking lag.
+    pub fn resume_from(&mut self, command: &[f32]) {
+        self.last = command.to_vec();
+        self.scratch = vec![0.0; command.len()];
+        self.current = vec![0.0; command.len()];
     }
 
     /// The action for the world's current state: joint targets (rad) then gripper (1.0 close).
@@ -162,10 +183,13 @@ impl Expert {
 
     /// Goal point, gripper command and speed for this tick; advances the phase machine.
     fn plan(&mut self, world: &World, k: usize) -> ([f32; 2], bool, Move) {
-        let sub = self.task.subtasks[k];
-        let Some(bi) = world.target_block(k) else {
+        let mut sub = self.task.subtasks[k];
+        let Some(bi) = self.decoy.or(world.target_block(k)) else {
             return (world.end_effector(), false, Move::Hold);
         };
+        if self.decoy.is_some() {
+            sub.kind = SubtaskKind::Reach;
+        }
         let block = world.blocks()[bi].pos;
         let ee = world.end_effector();
         let open_enough = world.gripper_opening_mm() >= world.grip_width_mm() + 5.0;
@@ -427,6 +451,30 @@ mod tests {
             w.set_joint_targets(&a[..3]);
             w.set_gripper_closed(a[3] > 0.5);
             w.step(0.05);
+        }
+    }
+
+    #[test]
+    fn a_decoy_goes_to_the_block_it_is_given_whatever_the_task() {
+        let cfg = crate::default_config();
+        for id in ["reach/red", "pick_place_bin/green"] {
+            let task = Task::from_id(id).unwrap();
+            let world = World::new(&cfg, &task, 4);
+            let named = world.target_block(0).unwrap();
+            for b in (0..world.blocks().len()).filter(|&b| b != named) {
+                let mut w = world.clone();
+                let mut x = Expert::decoy(&task, 9, b);
+                for _ in 0..60 {
+                    let a = x.act(&w);
+                    assert_eq!(a[3], 0.0, "{id}: the decoy never closes the gripper");
+                    w.set_joint_targets(&a[..3]);
+                    w.set_gripper_closed(false);
+                    w.step(0.05);
+                }
+                let d = dist(w.end_effector(), w.blocks()[b].pos);
+                assert!(d < 0.03, "{id}: decoy for block {b} ended {d} m from it");
+                assert!(!w.success(), "{id}: a decoy does not do the task");
+            }
         }
     }
 

@@ -166,6 +166,7 @@ mod tests {
             0,
             5,
             Camera::new(32, 32),
+            0,
         );
         let dir = tempfile::tempdir().unwrap();
         let png_path = dir.path().join("ep.png");
