@@ -71,6 +71,9 @@ pub struct Episode {
     /// Which of those blocks the instruction names (its first subtask's), if any: the slot of
     /// [`Episode::target_xy`].
     pub named: Option<usize>,
+    /// Ticks before this one are a recovery demonstration's decoy (the data set's
+    /// `detour_ticks`): fed to the model as history, never imitated. 0: every tick is the expert's.
+    pub imitate_from: usize,
 }
 
 impl Episode {
@@ -180,6 +183,7 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
             steps: t,
             instruction: entry.instruction.clone(),
             family: entry.family.clone(),
+            imitate_from: entry.detour_ticks.min(t),
         });
     }
     if out.is_empty() {
@@ -218,6 +222,9 @@ pub struct Batch {
     pub valid: Vec<bool>,
     /// Whether segment `b` starts at its episode's first frame.
     pub at_start: Vec<bool>,
+    /// `[B, T]`: whether the tick's action is the expert's, to imitate (not a detour's decoy,
+    /// [`Episode::imitate_from`]).
+    pub imitate: Vec<bool>,
     /// `[B, T, 2]` from [`Episode::target_xy`] (`NaN`: hidden, masked out of its loss).
     pub target_xy: Vec<f32>,
     /// `[B, T, BLOCKS_XY]` from [`Episode::blocks_xy`].
@@ -250,6 +257,7 @@ pub fn sample_batch(
         q: Vec::with_capacity(b * d),
         valid: Vec::with_capacity(b * t),
         at_start: Vec::with_capacity(b),
+        imitate: Vec::with_capacity(b * t),
         target_xy: Vec::with_capacity(b * t * 2),
         blocks_xy: Vec::with_capacity(b * t * BLOCKS_XY),
         joints: Vec::with_capacity(b * t * (a - 1)),
@@ -267,6 +275,7 @@ pub fn sample_batch(
         for k in 0..t {
             let i = (start + k).min(ep.steps - 1);
             batch.valid.push(start + k < ep.steps);
+            batch.imitate.push(i >= ep.imitate_from);
             batch.pixels.extend(
                 ep.frames[i * px..(i + 1) * px]
                     .iter()
@@ -394,6 +403,7 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 family: "synthetic".into(),
                 blocks_xy,
                 named: Some(0),
+                imitate_from: 0,
             }
         })
         .collect()
@@ -460,6 +470,7 @@ mod tests {
             family: String::new(),
             blocks_xy,
             named,
+            imitate_from: 0,
         }
     }
 

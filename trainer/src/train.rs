@@ -392,11 +392,15 @@ pub fn batch_losses(
         preds = Some(p);
     }
 
-    // Actor ticks: every valid tick whose history in the segment is what inference would see.
+    // Actor ticks: every valid tick whose history in the segment is what inference would see,
+    // and whose action is the expert's (a detour's decoy ticks are history only).
     let mut ticks = Vec::new();
     for bi in 0..b {
         let mut el: Vec<usize> = (0..t)
-            .filter(|&tau| batch.valid[bi * t + tau] && (batch.at_start[bi] || tau + 1 >= l))
+            .filter(|&tau| {
+                let i = bi * t + tau;
+                batch.valid[i] && batch.imitate[i] && (batch.at_start[bi] || tau + 1 >= l)
+            })
             .collect();
         if cfg.actor_ticks > 0 && el.len() > cfg.actor_ticks {
             for i in 0..cfg.actor_ticks {
@@ -1085,6 +1089,46 @@ mod tests {
             cfg.validate()
                 .unwrap_err()
                 .contains("first_window_action_weight")
+        );
+    }
+
+    #[test]
+    fn a_detours_decoy_ticks_are_history_never_targets() {
+        let _serial = crate::serial_test();
+        let (mut cfg, clean) = tiny_run(1);
+        cfg.action_dropout = 1.0; // no history: a tick's loss sees only its own target
+        let tr = Trainer::new(cfg.clone(), &clean);
+        let net = tr.net.as_ref().unwrap();
+        let a = cfg.spec.action_dim();
+        // The same episodes with absurd actions in the first 3 ticks (a decoy's, say).
+        let mut bad = clean.clone();
+        for ep in &mut bad {
+            ep.actions[..3 * a].fill(1e3);
+        }
+        let action_loss = |eps: &[Episode], from: usize| {
+            let eps: Vec<Episode> = eps
+                .iter()
+                .cloned()
+                .map(|mut e| {
+                    e.imitate_from = from;
+                    e
+                })
+                .collect();
+            let mut rng = Rng::new(5);
+            let batch = sample_batch(&eps, &tr.qs, &cfg.spec, 4, 8, 1.0, &mut rng);
+            assert_eq!(batch.imitate.iter().filter(|&&i| !i).count(), 4 * from);
+            let l = batch_losses(net, &batch, &cfg, 0, &mut rng, &tr.device);
+            l.action_mse
+        };
+        let (masked_clean, masked_bad) = (action_loss(&clean, 3), action_loss(&bad, 3));
+        assert_eq!(
+            masked_clean, masked_bad,
+            "decoy ticks reached the action loss"
+        );
+        let unmasked_bad = action_loss(&bad, 0);
+        assert!(
+            unmasked_bad > 1e3 * masked_clean,
+            "{unmasked_bad} vs {masked_clean}"
         );
     }
 
