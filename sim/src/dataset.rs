@@ -245,19 +245,46 @@ pub fn record_episode(
     camera: Camera,
     detour_ticks: usize,
 ) -> Episode {
+    let layout = World::new(cfg, task, derive_seed(seed, 2));
+    let named = layout.target_block(0);
+    let others: Vec<usize> = (0..layout.blocks().len())
+        .filter(|&b| Some(b) != named)
+        .collect();
+    let mut decoy = (detour_ticks > 0 && !others.is_empty()).then(|| {
+        let pick = others[Rng::new(derive_seed(seed, 6)).below(others.len())];
+        Expert::decoy(task, derive_seed(seed, 7), pick)
+    });
+    let ticks = if decoy.is_some() { detour_ticks } else { 0 };
+    record_led_episode(
+        cfg,
+        task,
+        phrasing,
+        seed,
+        camera,
+        ticks,
+        &mut |w, _, out| {
+            if let Some(d) = decoy.as_mut() {
+                d.act_into(w, out);
+            }
+        },
+    )
+}
+
+/// Record one episode in which `lead(world, frame, action)` acts for the first `lead_ticks`
+/// ticks (a decoy, or a policy being corrected: DAgger with the expert as the labeller) and the
+/// expert from there on, continuing from the lead's last command. `frame` is the image just
+/// recorded for the tick. The episode's `detour_ticks` is the number of lead ticks it holds.
+pub fn record_led_episode(
+    cfg: &DeviceConfig,
+    task: &Task,
+    phrasing: usize,
+    seed: u64,
+    camera: Camera,
+    lead_ticks: usize,
+    lead: &mut dyn FnMut(&World, &[u8], &mut [f32]),
+) -> Episode {
     let mut world = World::new(cfg, task, derive_seed(seed, 2));
     let mut expert = Expert::new(task, derive_seed(seed, 3));
-    let mut decoy = (detour_ticks > 0)
-        .then(|| {
-            let named = world.target_block(0);
-            let others: Vec<usize> = (0..world.blocks().len())
-                .filter(|&b| Some(b) != named)
-                .collect();
-            let mut r = Rng::new(derive_seed(seed, 6));
-            let pick = *others.get(r.below(others.len().max(1)))?;
-            Some(Expert::decoy(task, derive_seed(seed, 7), pick))
-        })
-        .flatten();
     let (j, s) = (world.joint_count(), task.subtasks.len());
     let max = crate::env::max_steps(task);
     let dt_s = 1.0 / cfg.control.rate_hz.max(1) as f32;
@@ -274,7 +301,7 @@ pub fn record_episode(
             subtasks: s,
             subtasks_done: 0,
             seed,
-            detour_ticks: if decoy.is_some() { detour_ticks } else { 0 },
+            detour_ticks: lead_ticks,
         },
         height: camera.height,
         width: camera.width,
@@ -293,14 +320,14 @@ pub fn record_episode(
         ep.joint_positions
             .extend_from_slice(world.joint_positions());
         ep.gripper_opening_mm.push(world.gripper_opening_mm());
-        match decoy.as_mut() {
-            Some(d) if ep.info.steps < detour_ticks => d.act_into(&world, &mut action),
-            Some(_) => {
+        let t = ep.info.steps;
+        if t < lead_ticks {
+            lead(&world, &frame, &mut action);
+        } else {
+            if t == lead_ticks && t > 0 {
                 expert.resume_from(&action[..j]);
-                decoy = None;
-                expert.act_into(&world, &mut action);
             }
-            None => expert.act_into(&world, &mut action),
+            expert.act_into(&world, &mut action);
         }
         ep.actions.extend_from_slice(&action);
         world.set_joint_targets(&action[..j]);

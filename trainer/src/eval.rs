@@ -8,6 +8,7 @@ use crate::model::DynaMind;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::ModelSpec;
 use dynamind_sim::camera::Camera;
+use dynamind_sim::dataset::{Detours, Index, Split, Writer, episode_plan, record_led_episode};
 use dynamind_sim::env::Env;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{HELD_OUT_FROM, PHRASINGS, Task, TaskFamily};
@@ -167,6 +168,71 @@ pub fn evaluate(
     Ok(out)
 }
 
+/// Record a data set of `episodes` episodes laid out as `dynamind-sim record --seed seed` lays
+/// them out (same tasks, phrasings and worlds), in which a share of the episodes (`leads`, drawn
+/// per episode as the sim draws detours) starts with `model` driving the arm closed loop for
+/// `leads.min_ticks..=max_ticks` ticks before the scripted expert takes over from where the
+/// policy left the arm: DAgger with the expert as the labeller, in the data set's detour format
+/// (the policy's ticks are `detour_ticks`, history for the trainer, never imitated).
+#[allow(clippy::too_many_arguments)]
+pub fn record_dagger(
+    model: &DynaMind,
+    spec: &ModelSpec,
+    dir: &std::path::Path,
+    families: &[TaskFamily],
+    episodes: usize,
+    seed: u64,
+    leads: Detours,
+    device: &Device,
+) -> Result<Index, String> {
+    let cfg = dynamind_sim::default_config();
+    if dynamind_sim::action_dim(&cfg) != spec.action_dim() {
+        return Err(format!(
+            "the model acts on {} joints but the sim arm has {}",
+            spec.joints,
+            cfg.arm.joints.len()
+        ));
+    }
+    leads.validate()?;
+    let camera = Camera::new(
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    let d = usize::from(spec.embed_dim);
+    let mut writer =
+        Writer::create(dir, cfg.arm.joints.len(), camera).map_err(|e| e.to_string())?;
+    for i in 0..episodes {
+        let (task, phrasing, ep_seed) = episode_plan(families, i, seed, Split::Train);
+        let ticks = leads.ticks(ep_seed);
+        let q = [embed_instruction(&task.instruction(phrasing), d)];
+        let mut stepper: Option<Stepper> = None;
+        let ep = record_led_episode(
+            &cfg,
+            &task,
+            phrasing,
+            ep_seed,
+            camera,
+            ticks,
+            &mut |w, img, out| {
+                let st = stepper.get_or_insert_with(|| {
+                    let start = [w.joint_positions().to_vec()];
+                    Stepper::new(model, spec, &q, &start, device, ep_seed)
+                });
+                out.copy_from_slice(&st.step(img)[0].command);
+            },
+        );
+        if let Some(t) = ep.actions.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "episode {i} ({}): the policy sent a non-finite command at tick {}",
+                task.id(),
+                t / spec.action_dim()
+            ));
+        }
+        writer.write(ep).map_err(|e| e.to_string())?;
+    }
+    writer.finish().map_err(|e| e.to_string())
+}
+
 /// The Markdown table of a report.
 pub fn markdown(r: &EvalReport) -> String {
     let mut s = format!(
@@ -243,6 +309,53 @@ mod tests {
                 .unwrap_err()
                 .contains("joints")
         );
+    }
+
+    #[test]
+    fn dagger_episodes_start_with_the_policy_then_the_expert_finishes() {
+        let _serial = crate::serial_test();
+        let mut spec = tiny_spec();
+        spec.joints = 3;
+        let dev = Device::flex();
+        let model = DynaMind::new(&spec, &dev, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let fams = [TaskFamily::Reach, TaskFamily::PickPlaceBin];
+        let leads = Detours {
+            prob: 1.0,
+            min_ticks: 4,
+            max_ticks: 4,
+        };
+        let index = record_dagger(&model, &spec, dir.path(), &fams, 4, 9, leads, &dev).unwrap();
+        let ds = dynamind_sim::dataset::Dataset::open(dir.path()).unwrap();
+        let cfg = dynamind_sim::default_config();
+        let camera = Camera::new(32, 32);
+        for (i, info) in index.episodes.iter().enumerate() {
+            assert_eq!(info.detour_ticks, 4, "{info:?}");
+            assert!(
+                info.success,
+                "the expert finishes what the policy started: {info:?}"
+            );
+            // The first 4 actions are the policy's closed-loop commands on that very world.
+            let (task, phrasing, s) = episode_plan(&fams, i, 9, Split::Train);
+            let mut env = Env::new(&cfg, &task, derive_seed(s, 2), camera);
+            let q = [embed_instruction(&task.instruction(phrasing), 16)];
+            let start = [env.world().joint_positions().to_vec()];
+            let mut st = Stepper::new(&model, &spec, &q, &start, &dev, s);
+            let ep = ds.load(i).unwrap();
+            let mut img = vec![0u8; 3 * 32 * 32];
+            for t in 0..4 {
+                env.observe(&mut img);
+                assert_eq!(ep.frame(t), &img[..], "episode {i} tick {t}");
+                let cmd = st.step(&img)[0].command.clone();
+                assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
+                env.step(&cmd).unwrap();
+            }
+        }
+        let mut two = default_spec();
+        two.joints = 2;
+        let m2 = DynaMind::new(&two, &dev, 1);
+        let e = record_dagger(&m2, &two, dir.path(), &fams, 1, 9, leads, &dev).unwrap_err();
+        assert!(e.contains("joints"), "{e}");
     }
 
     #[test]

@@ -1,10 +1,11 @@
-//! `dynamind-train eval`.
+//! `dynamind-train eval` and `dynamind-train dagger`.
 
 use anyhow::Context;
 use burn::tensor::Device;
 use clap::Args;
+use dynamind_sim::dataset::Detours;
 use dynamind_sim::tasks::TaskFamily;
-use dynamind_trainer::eval::{EvalPlan, EvalReport, evaluate, markdown};
+use dynamind_trainer::eval::{EvalPlan, EvalReport, evaluate, markdown, record_dagger};
 use dynamind_trainer::files::{MODEL_FILE, SPEC_FILE, load_model, read_spec, write_json};
 use std::path::PathBuf;
 
@@ -32,23 +33,89 @@ pub struct EvalArgs {
     name: String,
 }
 
+/// Flags of `dagger`.
+#[derive(Args, Debug)]
+pub struct DaggerArgs {
+    /// Run directory written by `fit`: the policy that drives the first ticks.
+    #[arg(long)]
+    run: PathBuf,
+    /// Output data set directory (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of episodes.
+    #[arg(long)]
+    episodes: usize,
+    /// Base seed, as `dynamind-sim record --seed` (same seed: same tasks and worlds).
+    #[arg(long)]
+    seed: u64,
+    /// Families to cycle through, comma-separated; default all.
+    #[arg(long, value_delimiter = ',')]
+    families: Vec<String>,
+    /// Share of the episodes (0 to 1) the policy starts before the expert takes over; the
+    /// others are plain expert demonstrations.
+    #[arg(long, default_value_t = 0.5)]
+    lead_prob: f32,
+    /// Policy ticks before the take-over, `MIN,MAX` (drawn uniformly per episode).
+    #[arg(long, value_delimiter = ',', default_values_t = [3, 12])]
+    lead_ticks: Vec<usize>,
+}
+
+/// The families named by `--families` (all when empty).
+fn parse_families(names: &[String]) -> anyhow::Result<Vec<TaskFamily>> {
+    if names.is_empty() {
+        return Ok(TaskFamily::ALL.to_vec());
+    }
+    names
+        .iter()
+        .map(|f| {
+            f.parse()
+                .with_context(|| format!("--families: unknown family {f:?}"))
+        })
+        .collect()
+}
+
+/// Run `dagger`.
+pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
+    let [min_ticks, max_ticks] = a.lead_ticks[..] else {
+        anyhow::bail!("--lead-ticks {:?}: give two numbers, MIN,MAX", a.lead_ticks);
+    };
+    let leads = Detours {
+        prob: a.lead_prob,
+        min_ticks,
+        max_ticks,
+    };
+    leads
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--lead-prob/--lead-ticks: {e}"))?;
+    let families = parse_families(&a.families)?;
+    let spec = read_spec(&a.run.join(SPEC_FILE))?;
+    let device = Device::flex();
+    let model = load_model(&spec, &a.run.join(MODEL_FILE), &device)?;
+    let t0 = std::time::Instant::now();
+    let index = record_dagger(
+        &model, &spec, &a.out, &families, a.episodes, a.seed, leads, &device,
+    )
+    .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
+    let led = index.episodes.iter().filter(|e| e.detour_ticks > 0).count();
+    let steps: usize = index.episodes.iter().map(|e| e.steps).sum();
+    println!(
+        "recorded {} episodes ({led} started by the policy, {} successful, {steps} steps) into {} in {:.0} s",
+        index.episodes.len(),
+        index.episodes.iter().filter(|e| e.success).count(),
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 /// Run `eval`.
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
     let spec = read_spec(&a.run.join(SPEC_FILE))?;
     let device = Device::flex();
     let model = load_model(&spec, &a.run.join(MODEL_FILE), &device)?;
-    let families: Vec<TaskFamily> = if a.families.is_empty() {
-        TaskFamily::ALL.to_vec()
-    } else {
-        a.families
-            .iter()
-            .map(|f| {
-                f.parse()
-                    .with_context(|| format!("--families: unknown family {f:?}"))
-            })
-            .collect::<anyhow::Result<_>>()?
-    };
+    let families = parse_families(&a.families)?;
     let t0 = std::time::Instant::now();
     let plan = EvalPlan {
         families,

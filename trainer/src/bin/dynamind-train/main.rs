@@ -1,5 +1,5 @@
 //! `dynamind-train`: train a DynaMind policy on sim demonstrations (`fit`) and evaluate it closed
-//! loop in the sim (`eval`).
+//! loop in the sim (`eval`), and record DAgger data with it (`dagger`).
 
 mod eval_cmd;
 mod fit;
@@ -23,12 +23,16 @@ enum Cmd {
     Fit(fit::FitArgs),
     /// Run closed-loop episodes in the sim with a trained run and report success per family.
     Eval(eval_cmd::EvalArgs),
+    /// Record a data set in which the trained policy starts some episodes and the scripted
+    /// expert takes over (DAgger: the expert labels the states the policy drives the arm into).
+    Dagger(eval_cmd::DaggerArgs),
 }
 
 fn run() -> anyhow::Result<ExitCode> {
     match Cli::parse().cmd {
         Cmd::Fit(a) => fit::fit(a)?,
         Cmd::Eval(a) => eval_cmd::eval(a)?,
+        Cmd::Dagger(a) => eval_cmd::dagger(a)?,
     }
     Ok(ExitCode::SUCCESS)
 }
