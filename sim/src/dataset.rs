@@ -270,6 +270,9 @@ pub fn record_episode(
     )
 }
 
+/// What acts before the expert in [`record_led_episode`]: `(world, frame, action out)`.
+pub type Lead<'a> = dyn FnMut(&World, &[u8], &mut [f32]) + 'a;
+
 /// Record one episode in which `lead(world, frame, action)` acts for the first `lead_ticks`
 /// ticks (a decoy, or a policy being corrected: DAgger with the expert as the labeller) and the
 /// expert from there on, continuing from the lead's last command. `frame` is the image just
@@ -281,7 +284,7 @@ pub fn record_led_episode(
     seed: u64,
     camera: Camera,
     lead_ticks: usize,
-    lead: &mut dyn FnMut(&World, &[u8], &mut [f32]),
+    lead: &mut Lead<'_>,
 ) -> Episode {
     let mut world = World::new(cfg, task, derive_seed(seed, 2));
     let mut expert = Expert::new(task, derive_seed(seed, 3));
