@@ -192,16 +192,7 @@ pub fn run() -> Result<ExitCode> {
             detour_ticks,
         } => {
             let fams = families(&tasks)?;
-            let [min_ticks, max_ticks] = detour_ticks[..] else {
-                bail!("--detour-ticks {detour_ticks:?}: give two numbers, MIN,MAX");
-            };
-            let detours = dataset::Detours {
-                prob: detour_prob,
-                min_ticks,
-                max_ticks,
-            };
-            detours
-                .validate()
+            let detours = dataset::Detours::from_flags(detour_prob, &detour_ticks)
                 .map_err(|e| anyhow::anyhow!("--detour-prob/--detour-ticks: {e}"))?;
             for (name, v) in [("--height", height), ("--width", width)] {
                 if !(8..=256).contains(&v) {

@@ -127,6 +127,20 @@ impl Detours {
         max_ticks: 1,
     };
 
+    /// From command-line values: a probability and `[MIN, MAX]` ticks, checked.
+    pub fn from_flags(prob: f32, ticks: &[usize]) -> Result<Detours, String> {
+        let [min_ticks, max_ticks] = ticks[..] else {
+            return Err(format!("ticks {ticks:?}: give two numbers, MIN,MAX"));
+        };
+        let d = Detours {
+            prob,
+            min_ticks,
+            max_ticks,
+        };
+        d.validate()?;
+        Ok(d)
+    }
+
     /// Check the fields; the message names the bad one.
     pub fn validate(&self) -> Result<(), String> {
         if !(0.0..=1.0).contains(&self.prob) {
@@ -500,7 +514,7 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
         ("subtask_done", "U8", vec![t, s], ep.subtask_done.clone()),
     ];
     let i = &ep.info;
-    let meta: Vec<(&str, String)> = vec![
+    let mut meta: Vec<(&str, String)> = vec![
         ("family", i.family.clone()),
         ("file", i.file.clone()),
         ("held_out", i.held_out.to_string()),
@@ -513,7 +527,6 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
         ("success", i.success.to_string()),
         ("task", i.task.clone()),
     ];
-    let mut meta = meta;
     if i.detour_ticks > 0 {
         // Only when there is one, so files without detours stay byte-identical to older ones.
         meta.insert(1, ("detour_ticks", i.detour_ticks.to_string()));
@@ -901,6 +914,10 @@ mod tests {
         );
         let e = Detours { min_ticks: 9, ..d }.validate().unwrap_err();
         assert!(e.contains("9..8"), "{e}");
+        assert_eq!(Detours::from_flags(1.0, &[5, 8]), Ok(d));
+        let e = Detours::from_flags(1.0, &[5]).unwrap_err();
+        assert!(e.contains("[5]: give two numbers"), "{e}");
+        assert!(Detours::from_flags(f32::NAN, &[5, 8]).is_err());
     }
 
     #[test]

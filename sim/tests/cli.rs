@@ -153,7 +153,7 @@ fn bad_flags_and_inputs_fail_with_a_clear_message() {
                 "--out",
                 d,
             ],
-            "--detour-ticks [6]: give two numbers",
+            "--detour-prob/--detour-ticks: ticks [6]: give two numbers",
         ),
         (
             vec![

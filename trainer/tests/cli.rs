@@ -131,6 +131,67 @@ fn fit_writes_the_contract_files_and_eval_reports() {
         serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
     assert_eq!(report["families"][0]["episodes"], 2);
     assert!(run.join("eval.md").is_file());
+
+    // DAgger data from the run: the policy leads 2 ticks of every episode, the expert finishes.
+    let dagger = tmp.path().join("dagger");
+    let text = run_ok(
+        bin()
+            .args([
+                "dagger",
+                "--episodes",
+                "2",
+                "--seed",
+                "3",
+                "--families",
+                "reach",
+            ])
+            .args(["--lead-prob", "1", "--lead-ticks", "2,2", "--run"])
+            .arg(&run)
+            .arg("--out")
+            .arg(&dagger),
+    );
+    assert!(
+        text.contains("recorded 2 episodes (2 started by the policy"),
+        "{text}"
+    );
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dagger.join("index.json")).unwrap()).unwrap();
+    for ep in index["episodes"].as_array().unwrap() {
+        assert_eq!(ep["detour_ticks"], 2, "{ep}");
+        assert_eq!(ep["success"], true, "{ep}");
+    }
+    for (flag, value, want) in [
+        (
+            "--lead-ticks",
+            "6",
+            "--lead-prob/--lead-ticks: ticks [6]: give two numbers",
+        ),
+        (
+            "--lead-prob",
+            "2",
+            "--lead-prob/--lead-ticks: detour probability 2",
+        ),
+    ] {
+        let out = bin()
+            .args([
+                "dagger",
+                "--episodes",
+                "1",
+                "--seed",
+                "3",
+                flag,
+                value,
+                "--run",
+            ])
+            .arg(&run)
+            .arg("--out")
+            .arg(&dagger)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{flag} {value}: {err}");
+    }
 }
 
 #[test]

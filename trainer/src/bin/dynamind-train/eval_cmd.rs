@@ -77,16 +77,7 @@ fn parse_families(names: &[String]) -> anyhow::Result<Vec<TaskFamily>> {
 /// Run `dagger`.
 pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
-    let [min_ticks, max_ticks] = a.lead_ticks[..] else {
-        anyhow::bail!("--lead-ticks {:?}: give two numbers, MIN,MAX", a.lead_ticks);
-    };
-    let leads = Detours {
-        prob: a.lead_prob,
-        min_ticks,
-        max_ticks,
-    };
-    leads
-        .validate()
+    let leads = Detours::from_flags(a.lead_prob, &a.lead_ticks)
         .map_err(|e| anyhow::anyhow!("--lead-prob/--lead-ticks: {e}"))?;
     let families = parse_families(&a.families)?;
     let spec = read_spec(&a.run.join(SPEC_FILE))?;
