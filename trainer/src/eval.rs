@@ -102,6 +102,19 @@ pub fn run_episodes(
     Ok(())
 }
 
+/// The sim's arm, if `spec`'s model acts on as many joints as it has.
+fn sim_arm_for(spec: &ModelSpec) -> Result<dynamind_firmware_config::DeviceConfig, String> {
+    let cfg = dynamind_sim::default_config();
+    if dynamind_sim::action_dim(&cfg) != spec.action_dim() {
+        return Err(format!(
+            "the model acts on {} joints but the sim arm has {}",
+            spec.joints,
+            cfg.arm.joints.len()
+        ));
+    }
+    Ok(cfg)
+}
+
 /// Run the plan's closed-loop episodes. Episode `i` of family `f` is laid out from
 /// `derive_seed(seed, 1000·f + i)`, so two models are compared on identical worlds.
 pub fn evaluate(
@@ -112,14 +125,7 @@ pub fn evaluate(
     mut progress: impl FnMut(&str, usize, usize),
 ) -> Result<Vec<FamilyResult>, String> {
     let (episodes, seed, held_out) = (plan.episodes, plan.seed, plan.held_out);
-    let cfg = dynamind_sim::default_config();
-    if dynamind_sim::action_dim(&cfg) != spec.action_dim() {
-        return Err(format!(
-            "the model acts on {} joints but the sim arm has {}",
-            spec.joints,
-            cfg.arm.joints.len()
-        ));
-    }
+    let cfg = sim_arm_for(spec)?;
     let (h, w) = (
         usize::from(spec.image_height),
         usize::from(spec.image_width),
@@ -185,14 +191,7 @@ pub fn record_dagger(
     leads: Detours,
     device: &Device,
 ) -> Result<Index, String> {
-    let cfg = dynamind_sim::default_config();
-    if dynamind_sim::action_dim(&cfg) != spec.action_dim() {
-        return Err(format!(
-            "the model acts on {} joints but the sim arm has {}",
-            spec.joints,
-            cfg.arm.joints.len()
-        ));
-    }
+    let cfg = sim_arm_for(spec)?;
     leads.validate()?;
     let camera = Camera::new(
         usize::from(spec.image_height),
