@@ -4,16 +4,18 @@
 //! arm has hardly moved, so only the instruction tells which block), and every 50 steps prints
 //! the training MSE and the MSE on the same ticks of another data set's layouts (`HELDOUT`), each
 //! with its mean-position baseline. `blind` zeroes `q` (the floor without the instruction), so
-//! the gap between the two is how much of the colour → block binding this fusion learns.
+//! the gap between the two is how much of the colour → block binding this fusion learns. `film`
+//! also conditions the encoder on `q` (FiLM: every conv layer's output `x` becomes
+//! `x·(1 + γ(q)) + β(q)`, per channel), so its keypoints can follow the named block.
 //!
-//! `cargo run --release -p dynamind-trainer --example binding_probe -- DATA HELDOUT instructed|blind [STEPS] [FRAMES] [FIRST]`
+//! `cargo run --release -p dynamind-trainer --example binding_probe -- DATA HELDOUT instructed|blind|film [STEPS] [FRAMES] [FIRST]`
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor};
-use dynamind_firmware_config::model::EncoderHead;
+use burn::tensor::activation::{relu, softmax};
+use burn::tensor::{Device, Tensor, TensorData};
+use dynamind_firmware_config::model::{EncoderHead, keypoint_grid};
 use dynamind_trainer::data::{embed_instruction, load_dataset};
 use dynamind_trainer::losses::{scalar, tensor};
 use dynamind_trainer::model::{DynaMind, Encoder, default_spec};
@@ -22,6 +24,8 @@ use dynamind_trainer::rng::Rng;
 #[derive(Module, Debug)]
 struct Probe {
     enc: Encoder,
+    /// FiLM layers, `q → [γ, β]` per conv layer (`film` only).
+    films: Vec<Linear>,
     l1: Linear,
     l2: Linear,
     l3: Linear,
@@ -34,10 +38,11 @@ fn main() -> anyhow::Result<()> {
         "usage: DATA HELDOUT instructed|blind [STEPS] [FRAMES] [FIRST]"
     );
     let held_dir = args.remove(1);
-    let use_q = match args[1].as_str() {
-        "instructed" => 1.0,
-        "blind" => 0.0,
-        other => anyhow::bail!("`{other}`: instructed or blind"),
+    let (use_q, film) = match args[1].as_str() {
+        "instructed" => (1.0, false),
+        "blind" => (0.0, false),
+        "film" => (1.0, true),
+        other => anyhow::bail!("`{other}`: instructed, blind or film"),
     };
     let steps: usize = args.get(2).map_or(Ok(400), |s| s.parse())?;
     let n: usize = args.get(3).map_or(Ok(128), |s| s.parse())?;
@@ -88,6 +93,14 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::flex().autodiff();
     let mut net = Probe {
         enc: DynaMind::new(&spec, &dev, 0).encoder,
+        films: if film {
+            spec.conv_channels
+                .iter()
+                .map(|&c| LinearConfig::new(d, 2 * usize::from(c)).init(&dev))
+                .collect()
+        } else {
+            Vec::new()
+        },
         l1: LinearConfig::new(2 * d, 256).init(&dev),
         l2: LinearConfig::new(256, 256).init(&dev),
         l3: LinearConfig::new(256, 2).init(&dev),
@@ -96,8 +109,34 @@ fn main() -> anyhow::Result<()> {
     let mut rng = Rng::new(1);
     let (mut acc, mut base) = (0.0, 0.0);
     let forward = |net: &Probe, pixels: Vec<f32>, q: Vec<f32>, xy: Vec<f32>| {
-        let e = net.enc.forward(tensor(pixels, [n, 3, h, w], &dev));
-        let x = Tensor::cat(vec![e, tensor(q, [n, d], &dev)], 1);
+        let q = tensor(q, [n, d], &dev);
+        let pixels = tensor(pixels, [n, 3, h, w], &dev);
+        let e = if net.films.is_empty() {
+            net.enc.forward(pixels)
+        } else {
+            // The keypoint encoder's forward with FiLM after every conv layer.
+            let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
+            let last = net.enc.convs.len() - 1;
+            for (i, (conv, f)) in net.enc.convs.iter().zip(&net.films).enumerate() {
+                x = conv.forward(x);
+                let c = x.dims()[1];
+                let gb = f.forward(q.clone());
+                let g = gb.clone().slice([0..n, 0..c]).reshape([n, c, 1, 1]);
+                let b = gb.slice([0..n, c..2 * c]).reshape([n, c, 1, 1]);
+                x = x.clone() * (g + 1.0) + b;
+                if i < last {
+                    x = relu(x);
+                }
+            }
+            let [_, c, hh, ww] = x.dims();
+            let logits = x.reshape([n * c, hh * ww]);
+            let peak = logits.clone().max_dim(1).reshape([n, c]);
+            let grid: Vec<f32> = keypoint_grid(hh, ww).flatten().collect();
+            let grid = Tensor::<2>::from_data(TensorData::new(grid, [hh * ww, 2]), &dev);
+            let kp = softmax(logits, 1).matmul(grid).reshape([n, 2 * c]);
+            net.enc.fc.forward(Tensor::cat(vec![kp, peak], 1))
+        };
+        let x = Tensor::cat(vec![e, q], 1);
         let out = net
             .l3
             .forward(relu(net.l2.forward(relu(net.l1.forward(x)))));
