@@ -259,27 +259,28 @@ pub fn record_episode(
     camera: Camera,
     detour_ticks: usize,
 ) -> Episode {
-    let layout = World::new(cfg, task, derive_seed(seed, 2));
-    let named = layout.target_block(0);
-    let others: Vec<usize> = (0..layout.blocks().len())
-        .filter(|&b| Some(b) != named)
-        .collect();
-    let mut decoy = (detour_ticks > 0 && !others.is_empty()).then(|| {
-        let pick = others[Rng::new(derive_seed(seed, 6)).below(others.len())];
-        Expert::decoy(task, derive_seed(seed, 7), pick)
-    });
-    let ticks = if decoy.is_some() { detour_ticks } else { 0 };
+    // The decoy is chosen from the world the recorder lays out, at its first tick. Every
+    // layout has a block besides the named one; were there none, the decoy would head for the
+    // named block (its ticks are still not imitated).
+    let mut decoy: Option<Expert> = None;
     record_led_episode(
         cfg,
         task,
         phrasing,
         seed,
         camera,
-        ticks,
+        detour_ticks,
         &mut |w, _, out| {
-            if let Some(d) = decoy.as_mut() {
-                d.act_into(w, out);
-            }
+            let d = decoy.get_or_insert_with(|| {
+                let named = w.target_block(0);
+                let others: Vec<usize> = (0..w.blocks().len())
+                    .filter(|&b| Some(b) != named)
+                    .collect();
+                let k = Rng::new(derive_seed(seed, 6)).below(others.len());
+                let pick = others.get(k).copied().or(named).unwrap_or(0);
+                Expert::decoy(task, derive_seed(seed, 7), pick)
+            });
+            d.act_into(w, out);
         },
     )
 }
