@@ -13,9 +13,9 @@
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::activation::{relu, softmax};
-use burn::tensor::{Device, Tensor, TensorData};
-use dynamind_firmware_config::model::{EncoderHead, keypoint_grid};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+use dynamind_firmware_config::model::EncoderHead;
 use dynamind_trainer::data::{embed_instruction, load_dataset};
 use dynamind_trainer::losses::{scalar, tensor};
 use dynamind_trainer::model::{DynaMind, Encoder, default_spec};
@@ -114,7 +114,7 @@ fn main() -> anyhow::Result<()> {
         let e = if net.films.is_empty() {
             net.enc.forward(pixels)
         } else {
-            // The keypoint encoder's forward with FiLM after every conv layer.
+            // The encoder's forward with FiLM after every conv layer, then its own head.
             let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
             let last = net.enc.convs.len() - 1;
             for (i, (conv, f)) in net.enc.convs.iter().zip(&net.films).enumerate() {
@@ -128,13 +128,7 @@ fn main() -> anyhow::Result<()> {
                     x = relu(x);
                 }
             }
-            let [_, c, hh, ww] = x.dims();
-            let logits = x.reshape([n * c, hh * ww]);
-            let peak = logits.clone().max_dim(1).reshape([n, c]);
-            let grid: Vec<f32> = keypoint_grid(hh, ww).flatten().collect();
-            let grid = Tensor::<2>::from_data(TensorData::new(grid, [hh * ww, 2]), &dev);
-            let kp = softmax(logits, 1).matmul(grid).reshape([n, 2 * c]);
-            net.enc.fc.forward(Tensor::cat(vec![kp, peak], 1))
+            net.enc.head_forward(x)
         };
         let x = Tensor::cat(vec![e, q], 1);
         let out = net

@@ -74,6 +74,12 @@ impl Encoder {
                 x = relu(x);
             }
         }
+        self.head_forward(x)
+    }
+
+    /// The head alone: the last conv layer's output `[N, C, h, w]` (after its ReLU when the head
+    /// is `Flatten`) → embeddings `[N, D]`.
+    pub fn head_forward(&self, x: Tensor<4>) -> Tensor<2> {
         let [n, c, h, w] = x.dims();
         match self.head {
             EncoderHead::Flatten => self.fc.forward(x.reshape([n, c * h * w])),
