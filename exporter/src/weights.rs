@@ -156,6 +156,12 @@ pub fn load_spec(run: &Path) -> Result<ModelSpec, ExportError> {
             ),
         });
     }
+    if spec.encoder_film {
+        return Err(ExportError::Spec {
+            file,
+            message: "encoder_film: this exporter does not build a frame graph conditioned on the instruction yet (train without FiLM to deploy)".into(),
+        });
+    }
     Ok(spec)
 }
 

@@ -399,6 +399,30 @@ fn spec_that_disagrees_with_the_weights_is_refused() {
 }
 
 #[test]
+fn specs_the_runtime_cannot_run_are_refused_by_name() {
+    let write = |spec: ModelSpec| {
+        move |run: &Path| {
+            std::fs::write(run.join(SPEC_FILE), serde_json::to_string(&spec).unwrap()).unwrap()
+        }
+    };
+    let e = bad(write(ModelSpec {
+        weighting: dynamind_firmware_config::model::Weighting::RandomFrame,
+        ..tiny_spec()
+    }));
+    assert!(matches!(e, ExportError::Spec { .. }), "{e}");
+    assert!(e.to_string().contains("RandomFrame"), "{e}");
+    let e = bad(write(ModelSpec {
+        encoder_film: true,
+        ..tiny_spec()
+    }));
+    assert!(matches!(e, ExportError::Spec { .. }), "{e}");
+    assert!(
+        e.to_string().contains(SPEC_FILE) && e.to_string().contains("encoder_film"),
+        "{e}"
+    );
+}
+
+#[test]
 fn unreadable_spec_is_named_with_its_line() {
     let e = bad(|run| {
         std::fs::write(

@@ -163,6 +163,12 @@ pub struct ModelSpec {
     /// What the encoder's linear layer reads from the last conv layer.
     #[serde(default)]
     pub encoder_head: EncoderHead,
+    /// FiLM conditioning of the image encoder on the instruction: every conv layer `i`'s output
+    /// `x` (before its ReLU) becomes `x·(1 + γ_i) + β_i` per channel, with `[γ_i, β_i] = q·W_i +
+    /// b_i` (tensor `encoder.films.{i}`, `D → 2·c_i`). The frame graph then also takes the
+    /// instruction embedding `q`. Specs written before the field existed have no FiLM.
+    #[serde(default)]
+    pub encoder_film: bool,
     /// Ticks ahead the act graph's joint outputs aim `H` (step 5 of the module docs): 1 means the
     /// outputs are this tick's joint targets, the meaning of every spec written before the field
     /// existed.
@@ -241,6 +247,7 @@ impl ModelSpec {
             conv_channels,
             conv_strides,
             encoder_head: EncoderHead::Flatten,
+            encoder_film: false,
             action_horizon: 1,
             instruction_encoder: InstructionEncoder::HashV1,
         }
@@ -623,9 +630,12 @@ pub(crate) mod tests {
     fn a_spec_written_before_the_newer_fields_keeps_its_meaning() {
         let mut v = serde_json::to_value(spec()).unwrap();
         let o = v.as_object_mut().unwrap();
-        assert!(o.remove("encoder_head").is_some() && o.remove("action_horizon").is_some());
+        for field in ["encoder_head", "encoder_film", "action_horizon"] {
+            assert!(o.remove(field).is_some(), "{field}");
+        }
         let old: ModelSpec = serde_json::from_value(v).unwrap();
         assert_eq!(old.encoder_head, EncoderHead::Flatten);
+        assert!(!old.encoder_film);
         assert_eq!(old.action_horizon, 1);
     }
 

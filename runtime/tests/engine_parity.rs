@@ -159,6 +159,25 @@ fn tampered_graph_file_is_refused_naming_the_file() {
 }
 
 #[test]
+fn a_manifest_spec_the_runtime_cannot_run_is_refused_by_field() {
+    for (field, value) in [
+        ("weighting", serde_json::json!("random_frame")),
+        ("encoder_film", serde_json::json!(true)),
+    ] {
+        let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+        let path = fx.bundle.join("manifest.json");
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        m["spec"][field] = value;
+        std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+        let e = Engine::load(&fx.bundle).err().expect("must refuse");
+        let msg = e.to_string();
+        assert!(matches!(e, EngineError::Bundle { .. }), "{msg}");
+        assert!(msg.contains(&format!("spec.{field}")), "{field}: {msg}");
+    }
+}
+
+#[test]
 fn missing_bundle_and_wrong_image_size_are_clear_errors() {
     let e = Engine::load(std::path::Path::new("/nonexistent/bundle"))
         .err()

@@ -112,7 +112,7 @@ fn main() -> anyhow::Result<()> {
         let q = tensor(q, [n, d], &dev);
         let pixels = tensor(pixels, [n, 3, h, w], &dev);
         let e = if net.films.is_empty() {
-            net.enc.forward(pixels)
+            net.enc.forward(pixels, q.clone())
         } else {
             // The encoder's forward with FiLM after every conv layer, then its own head.
             let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);

@@ -8,9 +8,9 @@
 //! `cargo run --release -p dynamind-trainer --example encoder_probe -- DATA flatten|keypoints frames|segments [STEPS] [BATCH SEGMENT]`
 
 use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use dynamind_firmware_config::model::EncoderHead;
-use dynamind_trainer::data::{load_dataset, sample_batch, sample_frames};
+use dynamind_trainer::data::{FrameTruth, load_dataset, sample_batch, sample_frames};
 use dynamind_trainer::losses::{scalar, tensor};
 use dynamind_trainer::model::{AuxHeads, DynaMind, TrainNet, default_spec};
 use dynamind_trainer::rng::Rng;
@@ -47,13 +47,6 @@ fn main() -> anyhow::Result<()> {
     );
     let n = b * t;
     let dev = Device::flex().autodiff();
-    let mut net = TrainNet {
-        model: DynaMind::new(&spec, &dev, 0),
-        aux: Some(AuxHeads::new(&spec, false, &dev)),
-    };
-    let mut opt = AdamWConfig::new().init();
-    let mut rng = Rng::new(1);
-    let qs = vec![vec![0.0; usize::from(spec.embed_dim)]; eps.len()];
     // The blocks read-out alone, as training computes it.
     let blocks_only = LossWeights {
         consistency: 0.0,
@@ -63,7 +56,16 @@ fn main() -> anyhow::Result<()> {
         target_aux: 0.0,
         blocks_aux: 1.0,
         joints_aux: 0.0,
+        frame_target_aux: 0.0,
     };
+    let mut net = TrainNet {
+        model: DynaMind::new(&spec, &dev, 0),
+        aux: Some(AuxHeads::new(&spec, &blocks_only, &dev)),
+    };
+    let mut opt = AdamWConfig::new().init();
+    let mut rng = Rng::new(1);
+    let d = usize::from(spec.embed_dim);
+    let qs = vec![vec![0.0; d]; eps.len()];
     let every_frame = vec![true; n];
     let mut acc = 0.0;
     for step in 0..steps {
@@ -71,15 +73,20 @@ fn main() -> anyhow::Result<()> {
             let batch = sample_batch(&eps, &qs, &spec, b, t, 0.5, &mut rng);
             (batch.pixels, batch.blocks_xy)
         } else {
-            let f = sample_frames(&eps, &spec, n, &mut rng);
+            let f = sample_frames(&eps, &qs, &spec, n, &mut rng);
             (f.pixels, f.blocks_xy)
         };
-        let e = net
-            .model
-            .encoder
-            .forward(tensor(pixels, [n, 3, h, w], &dev));
+        let e = net.model.encoder.forward(
+            tensor(pixels, [n, 3, h, w], &dev),
+            Tensor::zeros([n, d], &dev),
+        );
         let heads = net.aux.as_ref().expect("built with heads");
-        let loss = frame_aux_loss(heads, e, &xy, &[], &every_frame, &blocks_only, &dev);
+        let truth = FrameTruth {
+            blocks_xy: &xy,
+            joints: &[],
+            target_xy: &[],
+        };
+        let loss = frame_aux_loss(heads, e, truth, &every_frame, &blocks_only, &dev);
         acc += scalar(&loss);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = opt.step(1e-3, net, grads);

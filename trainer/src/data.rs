@@ -233,6 +233,17 @@ pub struct Batch {
     pub joints: Vec<f32>,
 }
 
+impl Batch {
+    /// What the frame read-outs train on.
+    pub fn truth(&self) -> FrameTruth<'_> {
+        FrameTruth {
+            blocks_xy: &self.blocks_xy,
+            joints: &self.joints,
+            target_xy: &self.target_xy,
+        }
+    }
+}
+
 /// Cut a batch of `b` segments of `t` frames from `episodes`.
 pub fn sample_batch(
     episodes: &[Episode],
@@ -304,27 +315,38 @@ pub fn sample_batch(
 }
 
 /// `n` single frames from random episodes and ticks, for training the encoder on its own
-/// (`TrainConfig::encoder_pretrain_steps`): pixels as f32 0..=255 `[n, 3, H, W]`, every block's
-/// position `[n, BLOCKS_XY]` and the joint positions `[n, J]`.
-pub fn sample_frames(episodes: &[Episode], spec: &ModelSpec, n: usize, rng: &mut Rng) -> Frames {
+/// (`TrainConfig::encoder_pretrain_steps`): pixels as f32 0..=255 `[n, 3, H, W]`, each frame's
+/// episode instruction embedding (`qs[e]` for episode `e`) and what is known about the frame.
+pub fn sample_frames(
+    episodes: &[Episode],
+    qs: &[Vec<f32>],
+    spec: &ModelSpec,
+    n: usize,
+    rng: &mut Rng,
+) -> Frames {
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let j = spec.action_dim() - 1;
     let mut out = Frames {
         pixels: Vec::with_capacity(n * px),
+        q: Vec::with_capacity(n * usize::from(spec.embed_dim)),
         blocks_xy: Vec::with_capacity(n * BLOCKS_XY),
         joints: Vec::with_capacity(n * j),
+        target_xy: Vec::with_capacity(n * 2),
     };
     for _ in 0..n {
-        let ep = &episodes[rng.below(episodes.len())];
+        let e = rng.below(episodes.len());
+        let ep = &episodes[e];
         let i = rng.below(ep.steps);
         out.pixels.extend(
             ep.frames[i * px..(i + 1) * px]
                 .iter()
                 .map(|&p| f32::from(p)),
         );
+        out.q.extend_from_slice(&qs[e]);
         out.blocks_xy
             .extend_from_slice(&ep.blocks_xy[i * BLOCKS_XY..(i + 1) * BLOCKS_XY]);
         out.joints.extend_from_slice(&ep.joints[i * j..(i + 1) * j]);
+        out.target_xy.extend_from_slice(&ep.target_xy(i));
     }
     out
 }
@@ -334,10 +356,44 @@ pub fn sample_frames(episodes: &[Episode], spec: &ModelSpec, n: usize, rng: &mut
 pub struct Frames {
     /// Pixels as f32 0..=255, `[n, 3, H, W]`.
     pub pixels: Vec<f32>,
+    /// The frame's instruction embedding, `[n, D]`.
+    pub q: Vec<f32>,
     /// `[n, BLOCKS_XY]`, `NaN` where hidden.
     pub blocks_xy: Vec<f32>,
     /// `[n, J]`.
     pub joints: Vec<f32>,
+    /// `[n, 2]` from [`Episode::target_xy`].
+    pub target_xy: Vec<f32>,
+}
+
+impl Frames {
+    /// What the frame read-outs train on.
+    pub fn truth(&self) -> FrameTruth<'_> {
+        FrameTruth {
+            blocks_xy: &self.blocks_xy,
+            joints: &self.joints,
+            target_xy: &self.target_xy,
+        }
+    }
+}
+
+/// What is known about `N` frames, for the frame read-outs (`train::frame_aux_loss`).
+#[derive(Debug, Clone, Copy)]
+pub struct FrameTruth<'a> {
+    /// `[N, BLOCKS_XY]`, `NaN` where hidden.
+    pub blocks_xy: &'a [f32],
+    /// `[N, J]`.
+    pub joints: &'a [f32],
+    /// `[N, 2]`, the named block ([`Episode::target_xy`]), `NaN` where hidden or none is named.
+    pub target_xy: &'a [f32],
+}
+
+/// Each of `rows` instruction embeddings `q [rows, D]` repeated for its `per_row` frames:
+/// `[rows·per_row, D]`, what the encoder takes beside the frames (`Encoder::forward`).
+pub fn per_frame(q: &[f32], d: usize, per_row: usize) -> Vec<f32> {
+    q.chunks_exact(d)
+        .flat_map(|row| std::iter::repeat_n(row, per_row).flatten().copied())
+        .collect()
 }
 
 /// A synthetic task family for tests: a bright square moves toward one of two corners named by

@@ -153,7 +153,8 @@ impl<'m> Stepper<'m> {
             [n, 3, h, w],
             dev,
         );
-        let e = self.model.encoder.forward(pixels);
+        let q: Vec<f32> = self.rows.iter().flat_map(|r| r.q.iter().copied()).collect();
+        let e = self.model.encoder.forward(pixels, tensor(q, [n, d], dev));
         let score = self.model.scorer.forward(e.clone());
         let e_host = host(e);
         let score_host = host(score);
@@ -306,7 +307,7 @@ pub fn to_command(action: &[f32]) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::{embed_instruction, synthetic_episodes};
+    use crate::data::{embed_instruction, per_frame, synthetic_episodes};
     use crate::losses::fuse;
     use crate::model::{DynaMind, tiny_spec};
 
@@ -320,6 +321,58 @@ mod tests {
         for horizon in [1, 3] {
             step_by_step_at(horizon);
         }
+    }
+
+    #[test]
+    fn with_film_each_row_sees_its_own_instruction() {
+        let _serial = crate::serial_test();
+        use burn::module::Param;
+        use burn::tensor::{Distribution, Tensor};
+        let spec = ModelSpec {
+            encoder_film: true,
+            ..tiny_spec()
+        };
+        let d = 16;
+        let dev = Device::flex();
+        let mut model = DynaMind::new(&spec, &dev, 2);
+        for f in &mut model.encoder.films {
+            let shape = f.weight.val().dims();
+            f.weight =
+                Param::from_tensor(Tensor::random(shape, Distribution::Normal(0.0, 0.5), &dev));
+        }
+        let eps = synthetic_episodes(&spec, 2, 2, 6);
+        let qs: Vec<Vec<f32>> = ["go to the red block", "push the blue block"]
+            .iter()
+            .map(|t| embed_instruction(t, d))
+            .collect();
+        let starts = vec![eps[0].start_joints().to_vec(); 2];
+        let mut st = Stepper::new(&model, &spec, &qs, &starts, &dev, 0);
+        let px = 3 * 32 * 32;
+        let image = &eps[0].frames[..px];
+        let recs = st.step(&[image, image].concat());
+        for (r, q) in recs.iter().zip(&qs) {
+            let one = host(model.encoder.forward(
+                tensor(
+                    image.iter().map(|&p| f32::from(p)).collect(),
+                    [1, 3, 32, 32],
+                    &dev,
+                ),
+                tensor(q.clone(), [1, d], &dev),
+            ));
+            for (a, b) in r.embedding.iter().zip(&one) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+        }
+        let diff: f32 = recs[0]
+            .embedding
+            .iter()
+            .zip(&recs[1].embedding)
+            .map(|(a, b)| (a - b).abs())
+            .sum();
+        assert!(
+            diff > 1e-3,
+            "same image, other instruction: the embedding must differ ({diff})"
+        );
     }
 
     #[test]
@@ -371,7 +424,9 @@ mod tests {
             [12, 3, 32, 32],
             &dev,
         );
-        let e = model.encoder.forward(pixels);
+        let e = model
+            .encoder
+            .forward(pixels, tensor(per_frame(&q, d, 12), [12, d], &dev));
         let w = model.scorer.forward(e.clone());
         let h = fuse(e.clone().reshape([1, 6, c, d]), w.reshape([1, 6, c, 1]));
         let e_host = host(e);

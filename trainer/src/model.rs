@@ -32,6 +32,9 @@ pub struct Encoder {
     pub convs: Vec<Conv2d>,
     /// Head input (`ModelSpec::encoder_fc_in`) → `D`, no activation.
     pub fc: Linear,
+    /// FiLM layers `q → [γ_i, β_i]` (`D → 2·c_i`), one per conv layer, named
+    /// `encoder.films.{i}`; empty unless `ModelSpec::encoder_film`.
+    pub films: Vec<Linear>,
     #[module(skip)]
     head: EncoderHead,
 }
@@ -56,20 +59,46 @@ impl Encoder {
             );
             c_in = c;
         }
+        let d = usize::from(spec.embed_dim);
+        // Zero-initialised: FiLM starts as the identity, and zeros draw nothing from the seeded
+        // RNG, so every other weight is the one the same seed gives without FiLM.
+        let films = if spec.encoder_film {
+            spec.conv_channels
+                .iter()
+                .map(|&c| {
+                    LinearConfig::new(d, 2 * usize::from(c))
+                        .with_initializer(Initializer::Zeros)
+                        .init(device)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         Encoder {
             convs,
-            fc: linear(spec.encoder_fc_in(), usize::from(spec.embed_dim), device),
+            fc: linear(spec.encoder_fc_in(), d, device),
+            films,
             head: spec.encoder_head,
         }
     }
 
-    /// Raw pixel values `[N, 3, H, W]` (0..=255 as f32) → embeddings `[N, D]`.
-    pub fn forward(&self, pixels: Tensor<4>) -> Tensor<2> {
+    /// Raw pixel values `[N, 3, H, W]` (0..=255 as f32) and each image's instruction embedding
+    /// `[N, D]` → embeddings `[N, D]`. The instruction is read only with FiLM
+    /// (`ModelSpec::encoder_film`).
+    pub fn forward(&self, pixels: Tensor<4>, instruction: Tensor<2>) -> Tensor<2> {
         // Normalisation lives inside the model so the frame graph takes the camera's u8 image.
         let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
+        let n = x.dims()[0];
         let last = self.convs.len() - 1;
         for (i, conv) in self.convs.iter().enumerate() {
             x = conv.forward(x);
+            if let Some(film) = self.films.get(i) {
+                let c = x.dims()[1];
+                let gb = film.forward(instruction.clone()); // [N, 2c] = [γ, β]
+                let gamma = gb.clone().slice([0..n, 0..c]).reshape([n, c, 1, 1]);
+                let beta = gb.slice([0..n, c..2 * c]).reshape([n, c, 1, 1]);
+                x = x * (gamma + 1.0) + beta;
+            }
             if i < last || self.head == EncoderHead::Flatten {
                 x = relu(x);
             }
@@ -394,14 +423,18 @@ pub struct AuxHeads {
     /// Frame embedding `e_t` → the arm's measured joint positions (`J` values); present only
     /// when `LossWeights::joints_aux` is on, so checkpoints written before it existed still load.
     pub joints: Option<Linear>,
+    /// Frame embedding `e_t` → the named block's image position `[x, y]`; present only when
+    /// `LossWeights::frame_target_aux` is on.
+    pub frame_target: Option<Linear>,
 }
 
 impl AuxHeads {
-    /// Zero-initialised heads for `spec`. Burn draws parameters lazily, at their first use, from
-    /// the device RNG that [`DynaMind::new`] seeded; zeros draw nothing, so adding the heads
-    /// leaves the policy's initial weights exactly as without them (a linear read-out learns
-    /// from zero: its weight gradient is the input times the error).
-    pub fn new(spec: &ModelSpec, with_joints: bool, device: &Device) -> Self {
+    /// Zero-initialised heads for `spec`, the optional ones where `weights` turn them on. Burn
+    /// draws parameters lazily, at their first use, from the device RNG that [`DynaMind::new`]
+    /// seeded; zeros draw nothing, so adding the heads leaves the policy's initial weights
+    /// exactly as without them (a linear read-out learns from zero: its weight gradient is the
+    /// input times the error).
+    pub fn new(spec: &ModelSpec, weights: &crate::train::LossWeights, device: &Device) -> Self {
         let d = usize::from(spec.embed_dim);
         let zeros = |n| {
             LinearConfig::new(d, n)
@@ -411,7 +444,8 @@ impl AuxHeads {
         AuxHeads {
             target: zeros(2),
             blocks: zeros(crate::data::BLOCKS_XY),
-            joints: with_joints.then(|| zeros(spec.action_dim() - 1)),
+            joints: (weights.joints_aux > 0.0).then(|| zeros(spec.action_dim() - 1)),
+            frame_target: (weights.frame_target_aux > 0.0).then(|| zeros(2)),
         }
     }
 }
@@ -543,6 +577,53 @@ mod tests {
         assert_eq!(p1.len(), 5 * d);
         for i in 0..3 * d {
             assert!((p1[i] - p2[i]).abs() < 1e-5, "token {} changed", i / d);
+        }
+    }
+
+    #[test]
+    fn film_starts_as_the_plain_encoder_then_modulates_each_row_by_its_instruction() {
+        let _serial = crate::serial_test();
+        let dev = Device::flex();
+        let plain = tiny_spec();
+        let film = ModelSpec {
+            encoder_film: true,
+            ..plain.clone()
+        };
+        let (n, d, c) = (2, 16, 8);
+        let px: Vec<f32> = (0..n * 3 * 32 * 32)
+            .map(|i| ((i * 37) % 256) as f32)
+            .collect();
+        let pixels = || tensor(px.clone(), [n, 3, 32, 32], &dev);
+        let mut q = vec![0.0; n * d];
+        q[0] = 0.25; // row 0: q_0 = 0.25, row 1: q_0 = -0.75
+        q[d] = -0.75;
+        let q = || tensor(q.clone(), [n, d], &dev);
+        // Zero-initialised FiLM is the identity, and it draws nothing: the same seed gives the
+        // plain model's weights and embeddings.
+        // (Burn draws a parameter at its first use, so each model runs before the next is built.)
+        let m = DynaMind::new(&film, &dev, 4);
+        assert_eq!(m.encoder.films.len(), 2);
+        let a = host(m.encoder.forward(pixels(), q()));
+        let p = DynaMind::new(&plain, &dev, 4);
+        assert_eq!(a, host(p.encoder.forward(pixels(), q())));
+        // Last layer: γ = −1 (bias) silences the conv; β_ch = q_0 + 0.5 (weight row 0, bias). So
+        // the flattened head sees relu(q_0 + 0.5) everywhere: 0.75 for row 0, 0 for row 1.
+        let mut enc = m.encoder;
+        let mut w = vec![0.0; d * 2 * c];
+        let mut bias = vec![-1.0; 2 * c];
+        for ch in 0..c {
+            w[c + ch] = 1.0; // input 0 → β_ch
+            bias[c + ch] = 0.5;
+        }
+        enc.films[1].weight = Param::from_tensor(tensor(w, [d, 2 * c], &dev));
+        enc.films[1].bias = Some(Param::from_tensor(tensor(bias, [2 * c], &dev)));
+        let got = host(enc.forward(pixels(), q()));
+        let flat = film.conv_flat_dim();
+        let mut head_in = vec![0.75; flat];
+        head_in.extend(vec![0.0; flat]);
+        let want = host(enc.fc.forward(tensor(head_in, [n, flat], &dev)));
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{g} vs {w}");
         }
     }
 

@@ -1,7 +1,10 @@
 //! The training configuration, the loss of one batch, and the optimisation loop with CSV logging
 //! and checkpoints.
 
-use crate::data::{BLOCKS_XY, Batch, Episode, embed_instruction, sample_batch, sample_frames};
+use crate::data::{
+    BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, per_frame, sample_batch,
+    sample_frames,
+};
 use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
@@ -40,6 +43,11 @@ pub struct LossWeights {
     /// MSE of a linear read-out of each `e_t` to the arm's measured joint positions (rad); 0 = off.
     #[serde(default)]
     pub joints_aux: f32,
+    /// Masked MSE of a linear read-out of each `e_t` to the named block's image position
+    /// (`Episode::target_xy`); 0 = off. With FiLM (`ModelSpec::encoder_film`) the embedding can
+    /// know which block the instruction names; without it this read-out can only guess.
+    #[serde(default)]
+    pub frame_target_aux: f32,
 }
 
 impl LossWeights {
@@ -51,7 +59,7 @@ impl LossWeights {
     /// Whether a read-out of the frame embedding `e_t` is trained (what encoder pre-training
     /// trains on).
     pub fn frame_aux(&self) -> bool {
-        self.blocks_aux > 0.0 || self.joints_aux > 0.0
+        self.blocks_aux > 0.0 || self.joints_aux > 0.0 || self.frame_target_aux > 0.0
     }
 }
 
@@ -173,6 +181,7 @@ impl TrainConfig {
                 target_aux: 0.0,
                 blocks_aux: 0.0,
                 joints_aux: 0.0,
+                frame_target_aux: 0.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
             detach_dynamics: false,
@@ -221,6 +230,7 @@ impl TrainConfig {
             ("loss_weights.target_aux", lw.target_aux),
             ("loss_weights.blocks_aux", lw.blocks_aux),
             ("loss_weights.joints_aux", lw.joints_aux),
+            ("loss_weights.frame_target_aux", lw.frame_target_aux),
             ("encoder_grad_scale", self.encoder_grad_scale),
             (
                 "first_window_action_weight",
@@ -244,7 +254,7 @@ impl TrainConfig {
         if self.encoder_pretrain_steps > 0 && !lw.frame_aux() {
             return Err(format!(
                 "encoder_pretrain_steps = {}: pre-training trains the frame read-outs; \
-                 set loss_weights.blocks_aux or loss_weights.joints_aux above 0",
+                 set loss_weights.blocks_aux, joints_aux or frame_target_aux above 0",
                 self.encoder_pretrain_steps
             ));
         }
@@ -321,7 +331,8 @@ pub fn batch_losses(
 
     // Frames → embeddings and scores (eq. 1).
     let pixels = tensor(batch.pixels.clone(), [b * t, 3, hh, ww], device);
-    let e_raw = model.encoder.forward(pixels); // [B·T, D]
+    let q_frames = tensor(per_frame(&batch.q, d, t), [b * t, d], device);
+    let e_raw = model.encoder.forward(pixels, q_frames); // [B·T, D]
     // What the policy sees: the same values, its gradient into the encoder scaled.
     let e = scale_grad(e_raw.clone(), cfg.encoder_grad_scale);
     let w = match s.weighting {
@@ -449,15 +460,9 @@ pub fn batch_losses(
     }
     let lw = &cfg.loss_weights;
     let mut l_aux = match &net.aux {
-        Some(aux) if lw.frame_aux() => frame_aux_loss(
-            aux,
-            e_raw,
-            &batch.blocks_xy,
-            &batch.joints,
-            &batch.valid,
-            lw,
-            device,
-        ),
+        Some(aux) if lw.frame_aux() => {
+            frame_aux_loss(aux, e_raw, batch.truth(), &batch.valid, lw, device)
+        }
         _ => zero(),
     };
     let (l_mse, l_bce) = if m == 0 {
@@ -557,21 +562,33 @@ pub fn scale_grad<const N: usize>(x: Tensor<N>, s: f32) -> Tensor<N> {
 }
 
 /// The weighted frame read-out losses on embeddings `e [N, D]`: every block's image position
-/// (`blocks_xy [N, BLOCKS_XY]`, `NaN` = hidden) and the joint positions (`joints [N, J]`), over
-/// the frames with `valid[i]`. A weight of 0 (or a missing joints head) computes nothing.
+/// (`truth.blocks_xy`, `NaN` = hidden), the joint positions (`truth.joints`) and the named
+/// block's position (`truth.target_xy`), over the frames with `valid[i]`. A weight of 0 (or a
+/// missing head) computes nothing.
 pub fn frame_aux_loss(
     aux: &AuxHeads,
     e: Tensor<2>,
-    blocks_xy: &[f32],
-    joints: &[f32],
+    truth: FrameTruth<'_>,
     valid: &[bool],
     lw: &LossWeights,
     device: &Device,
 ) -> Tensor<1> {
     let n = valid.len();
     let mut l = Tensor::<1>::zeros([1], device);
+    if let (Some(head), true) = (&aux.frame_target, lw.frame_target_aux > 0.0) {
+        let (vals, mut mask) = visible_xy(truth.target_xy);
+        for (m, &v) in mask.iter_mut().zip(valid) {
+            *m *= f32::from(u8::from(v));
+        }
+        l = l + masked_mse(
+            head.forward(e.clone()).reshape([n, 1, 2]),
+            tensor(vals, [n, 1, 2], device),
+            tensor(mask, [n, 1], device),
+        )
+        .mul_scalar(lw.frame_target_aux);
+    }
     if lw.blocks_aux > 0.0 {
-        let (vals, mut mask) = visible_xy(blocks_xy);
+        let (vals, mut mask) = visible_xy(truth.blocks_xy);
         let k = BLOCKS_XY / 2;
         for (i, m) in mask.iter_mut().enumerate() {
             *m *= f32::from(u8::from(valid[i / k]));
@@ -585,13 +602,13 @@ pub fn frame_aux_loss(
         .mul_scalar(lw.blocks_aux);
     }
     if let (Some(head), true) = (&aux.joints, lw.joints_aux > 0.0) {
-        let j = joints.len() / n.max(1);
+        let j = truth.joints.len() / n.max(1);
         let mask: Vec<f32> = valid.iter().map(|&v| f32::from(u8::from(v))).collect();
         // One masked row per frame: the mean over its joints.
         let pred = head.forward(e).reshape([n, 1, j]);
         l = l + masked_mse(
             pred,
-            tensor(joints.to_vec(), [n, 1, j], device),
+            tensor(truth.joints.to_vec(), [n, 1, j], device),
             tensor(mask, [n, 1], device),
         )
         .mul_scalar(lw.joints_aux);
@@ -703,7 +720,7 @@ impl Trainer {
             aux: cfg
                 .loss_weights
                 .has_aux()
-                .then(|| AuxHeads::new(&cfg.spec, cfg.loss_weights.joints_aux > 0.0, &device)),
+                .then(|| AuxHeads::new(&cfg.spec, &cfg.loss_weights, &device)),
         };
         let optim = AdamWConfig::new()
             .with_weight_decay(cfg.weight_decay)
@@ -746,6 +763,7 @@ impl Trainer {
             usize::from(cfg.spec.image_width),
         );
         let n = cfg.encoder_pretrain_frames;
+        let d = usize::from(cfg.spec.embed_dim);
         let valid = vec![true; n];
         let mut optim = AdamWConfig::new()
             .with_weight_decay(cfg.weight_decay)
@@ -753,25 +771,17 @@ impl Trainer {
             .init();
         let mut rng = Rng::new(cfg.seed.wrapping_add(2));
         for step in 0..cfg.encoder_pretrain_steps {
-            let f = sample_frames(episodes, &cfg.spec, n, &mut rng);
+            let mut f = sample_frames(episodes, &self.qs, &cfg.spec, n, &mut rng);
             let net = self.net.take().expect("model present between steps");
             let aux = net
                 .aux
                 .as_ref()
                 .expect("frame read-outs are on (validated)");
-            let e = net
-                .model
-                .encoder
-                .forward(tensor(f.pixels, [n, 3, h, w], &self.device));
-            let loss = frame_aux_loss(
-                aux,
-                e,
-                &f.blocks_xy,
-                &f.joints,
-                &valid,
-                &cfg.loss_weights,
-                &self.device,
+            let e = net.model.encoder.forward(
+                tensor(std::mem::take(&mut f.pixels), [n, 3, h, w], &self.device),
+                tensor(std::mem::take(&mut f.q), [n, d], &self.device),
             );
+            let loss = frame_aux_loss(aux, e, f.truth(), &valid, &cfg.loss_weights, &self.device);
             let value = scalar(&loss);
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             self.net = Some(optim.step(cfg.lr, net, grads));
@@ -1062,7 +1072,11 @@ mod tests {
             .iter()
             .map(|&p| f32::from(p))
             .collect();
-        let e = tr.model().encoder.forward(tensor(px, [1, 3, h, w], dev));
+        let q = embed_instruction(&eps[0].instruction, d);
+        let e = tr
+            .model()
+            .encoder
+            .forward(tensor(px, [1, 3, h, w], dev), tensor(q, [1, d], dev));
         let act = tr.model().actor.forward(
             Tensor::ones([1, d], dev),
             Tensor::ones([1, l, d], dev),
@@ -1186,6 +1200,29 @@ mod tests {
     }
 
     #[test]
+    fn with_film_the_frame_embedding_learns_the_named_target() {
+        let _serial = crate::serial_test();
+        // The synthetic target is the corner the instruction names; the image shows it only as
+        // the square's drift from a random start. A frame read-out of `e_t` learns it when the
+        // encoder reads the instruction (FiLM) and cannot when it does not.
+        let pretrained = |film: bool| {
+            let (mut cfg, eps) = tiny_run(1);
+            cfg.spec.encoder_film = film;
+            cfg.encoder_pretrain_steps = 100;
+            cfg.encoder_pretrain_frames = 32;
+            cfg.loss_weights.frame_target_aux = 1.0;
+            let mut tr = Trainer::new(cfg, &eps);
+            assert!(tr.net().aux.as_ref().unwrap().frame_target.is_some());
+            let mut losses = Vec::new();
+            tr.pretrain_encoder(&eps, |_, l| losses.push(l));
+            mean(&losses[90..])
+        };
+        let (film, plain) = (pretrained(true), pretrained(false));
+        // Measured: 0.0015 vs 0.064 (both start at 0.49).
+        assert!(film < 0.2 * plain, "FiLM {film} vs plain {plain}");
+    }
+
+    #[test]
     fn encoder_grad_scale_zero_keeps_policy_losses_out_of_the_encoder() {
         let _serial = crate::serial_test();
         let spec = tiny_spec();
@@ -1218,9 +1255,11 @@ mod tests {
                 old.encoder_grad_scale,
                 old.encoder_pretrain_steps,
                 old.loss_weights.joints_aux,
-                old.first_window_action_weight
+                old.first_window_action_weight,
+                old.loss_weights.frame_target_aux,
+                old.spec.encoder_film
             ),
-            (1.0, 0, 0.0, 1.0)
+            (1.0, 0, 0.0, 1.0, 0.0, false)
         );
     }
 }

@@ -426,6 +426,12 @@ impl Engine {
                 spec.weighting
             )));
         }
+        if spec.encoder_film {
+            return Err(berr(
+                "spec.encoder_film: this runtime has no frame graph conditioned on the instruction"
+                    .into(),
+            ));
+        }
         let need = |role: GraphRole| {
             manifest
                 .graph(role)

@@ -81,6 +81,10 @@ pub struct FitArgs {
     /// What the image encoder's linear layer reads: the flattened conv output or keypoints.
     #[arg(long, value_enum)]
     encoder_head: Option<HeadArg>,
+    /// Condition the image encoder on the instruction (FiLM after every conv layer). Such a
+    /// model trains and evaluates here; the exporter does not export it yet.
+    #[arg(long)]
+    encoder_film: bool,
     /// Output channels of the conv layers, comma-separated (with --conv-strides).
     #[arg(long, value_delimiter = ',')]
     conv_channels: Option<Vec<u16>>,
@@ -133,6 +137,11 @@ pub struct FitArgs {
     /// embedding must give the arm's measured joint positions (0 = off, the default).
     #[arg(long)]
     joints_aux_weight: Option<f32>,
+    /// Weight of the auxiliary frame target loss: a training-only linear read-out of each frame
+    /// embedding must give the named block's image position (0 = off, the default; meant for
+    /// --encoder-film, where the embedding can know which block is named).
+    #[arg(long)]
+    frame_target_aux_weight: Option<f32>,
     /// Factor on the gradient the policy losses send into the image encoder (1 = end to end, the
     /// default; 0 = the encoder learns only from the blocks/joints read-outs).
     #[arg(long)]
@@ -194,6 +203,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
             HeadArg::SpatialSoftmax => EncoderHead::SpatialSoftmax,
         };
     }
+    if a.encoder_film {
+        cfg.spec.encoder_film = true;
+    }
     if let Some(c) = &a.conv_channels {
         cfg.spec.conv_channels = heapless::Vec::from_slice(c)
             .map_err(|_| anyhow::anyhow!("--conv-channels: at most 8 layers"))?;
@@ -247,6 +259,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.joints_aux_weight {
         cfg.loss_weights.joints_aux = x;
+    }
+    if let Some(x) = a.frame_target_aux_weight {
+        cfg.loss_weights.frame_target_aux = x;
     }
     if let Some(x) = a.encoder_grad_scale {
         cfg.encoder_grad_scale = x;
