@@ -7,7 +7,8 @@
 //!
 //! Reads the run's `checkpoint/` (it holds the auxiliary heads, which `model.safetensors` does
 //! not). `target read-out` is the unweighted MSE of the target head alone (the frame read-outs
-//! are left out); `baseline` is the MSE of always answering the mean position.
+//! are left out), `frame target read-out` that of the frame target head (`frame_target_aux`; 0
+//! without it); `baseline` is the MSE of always answering the mean position.
 //!
 //! `cargo run --release -p dynamind-trainer --example teacher_forced -- RUN DATA [FIRST] [BATCHES]`
 
@@ -38,18 +39,33 @@ fn main() -> anyhow::Result<()> {
         .iter()
         .map(|e| embed_instruction(&e.instruction, d))
         .collect();
-    // Only the target read-out, unweighted, goes into `aux`.
+    // Only the target read-out, unweighted, goes into `aux`; then, in a second pass, only the
+    // frame target read-out.
     let mut probe = cfg.clone();
     let lw = &mut probe.loss_weights;
     lw.target_aux = f32::from(u8::from(lw.target_aux > 0.0));
-    (lw.blocks_aux, lw.joints_aux) = (0.0, 0.0);
+    (lw.blocks_aux, lw.joints_aux, lw.frame_target_aux) = (0.0, 0.0, 0.0);
+    let mut frame_probe = probe.clone();
+    let lw = &mut frame_probe.loss_weights;
+    lw.target_aux = 0.0;
+    lw.frame_target_aux = f32::from(u8::from(cfg.loss_weights.frame_target_aux > 0.0));
     let mut rng = Rng::new(99);
-    let (mut mse, mut aux, mut xy) = (0.0f64, 0.0f64, Vec::new());
+    let (mut mse, mut aux, mut frame_aux, mut xy) = (0.0f64, 0.0f64, 0.0f64, Vec::new());
     for _ in 0..batches {
         let b = sample_batch(&eps, &qs, &cfg.spec, cfg.batch, seg, 1.0, &mut rng);
+        let mut again = rng.clone();
         let l = batch_losses(tr.net(), &b, &probe, cfg.steps, &mut rng, &tr.device);
         mse += f64::from(l.action_mse);
         aux += f64::from(l.aux);
+        let l = batch_losses(
+            tr.net(),
+            &b,
+            &frame_probe,
+            cfg.steps,
+            &mut again,
+            &tr.device,
+        );
+        frame_aux += f64::from(l.aux);
         xy.extend(
             b.target_xy
                 .chunks_exact(2)
@@ -68,11 +84,12 @@ fn main() -> anyhow::Result<()> {
     let k = batches as f64;
     println!(
         "{} on {}, first {seg} ticks of each episode: action MSE {:.4} rad², target read-out \
-         MSE {:.4} (baseline {:.4})",
+         MSE {:.4}, frame target read-out MSE {:.4} (baseline {:.4})",
         run.display(),
         args[1],
         mse / k,
         aux / k,
+        frame_aux / k,
         baseline
     );
     Ok(())
