@@ -5,8 +5,9 @@
 //! the training MSE and the MSE on the same ticks of another data set's layouts (`HELDOUT`), each
 //! with its mean-position baseline. `blind` zeroes `q` (the floor without the instruction), so
 //! the gap between the two is how much of the colour → block binding this fusion learns. `film`
-//! also conditions the encoder on `q` (FiLM: every conv layer's output `x` becomes
-//! `x·(1 + γ(q)) + β(q)`, per channel), so its keypoints can follow the named block.
+//! also conditions the encoder on `q` (the model's FiLM, `ModelSpec::encoder_film`: every conv
+//! layer's output `x` becomes `x·(1 + γ(q)) + β(q)`, per channel), so its keypoints can follow
+//! the named block.
 //!
 //! `cargo run --release -p dynamind-trainer --example binding_probe -- DATA HELDOUT instructed|blind|film [STEPS] [FRAMES] [FIRST]`
 
@@ -24,8 +25,6 @@ use dynamind_trainer::rng::Rng;
 #[derive(Module, Debug)]
 struct Probe {
     enc: Encoder,
-    /// FiLM layers, `q → [γ, β]` per conv layer (`film` only).
-    films: Vec<Linear>,
     l1: Linear,
     l2: Linear,
     l3: Linear,
@@ -48,6 +47,7 @@ fn main() -> anyhow::Result<()> {
     let n: usize = args.get(3).map_or(Ok(128), |s| s.parse())?;
     let first: usize = args.get(4).map_or(Ok(4), |s| s.parse())?;
     let mut spec = default_spec();
+    spec.encoder_film = film;
     spec.encoder_head = EncoderHead::SpatialSoftmax;
     spec.conv_channels = heapless::Vec::from_slice(&[16, 32, 32]).expect("3 ≤ 8");
     spec.conv_strides = heapless::Vec::from_slice(&[2, 2, 1]).expect("3 ≤ 8");
@@ -93,14 +93,6 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::flex().autodiff();
     let mut net = Probe {
         enc: DynaMind::new(&spec, &dev, 0).encoder,
-        films: if film {
-            spec.conv_channels
-                .iter()
-                .map(|&c| LinearConfig::new(d, 2 * usize::from(c)).init(&dev))
-                .collect()
-        } else {
-            Vec::new()
-        },
         l1: LinearConfig::new(2 * d, 256).init(&dev),
         l2: LinearConfig::new(256, 256).init(&dev),
         l3: LinearConfig::new(256, 2).init(&dev),
@@ -111,25 +103,7 @@ fn main() -> anyhow::Result<()> {
     let forward = |net: &Probe, pixels: Vec<f32>, q: Vec<f32>, xy: Vec<f32>| {
         let q = tensor(q, [n, d], &dev);
         let pixels = tensor(pixels, [n, 3, h, w], &dev);
-        let e = if net.films.is_empty() {
-            net.enc.forward(pixels, q.clone())
-        } else {
-            // The encoder's forward with FiLM after every conv layer, then its own head.
-            let mut x = pixels.div_scalar(127.5).sub_scalar(1.0);
-            let last = net.enc.convs.len() - 1;
-            for (i, (conv, f)) in net.enc.convs.iter().zip(&net.films).enumerate() {
-                x = conv.forward(x);
-                let c = x.dims()[1];
-                let gb = f.forward(q.clone());
-                let g = gb.clone().slice([0..n, 0..c]).reshape([n, c, 1, 1]);
-                let b = gb.slice([0..n, c..2 * c]).reshape([n, c, 1, 1]);
-                x = x.clone() * (g + 1.0) + b;
-                if i < last {
-                    x = relu(x);
-                }
-            }
-            net.enc.head_forward(x)
-        };
+        let e = net.enc.forward(pixels, q.clone());
         let x = Tensor::cat(vec![e, q], 1);
         let out = net
             .l3
