@@ -7,7 +7,9 @@
 //! Per control tick `t = 0, 1, 2, …` with camera image `o_t` (u8 RGB `[3, H, W]`):
 //!
 //! 1. **frame**: `(e_t, w_t) = frame(o_t)`, `e_t ∈ R^D`, `w_t ∈ [0, 1]` (the FrameScorer; the
-//!    graph normalises pixels itself). Push `e_t` into the frame ring (capacity `L`).
+//!    graph normalises pixels itself; with [`ModelSpec::encoder_film`] it also takes the
+//!    instruction embedding `q` — the trainer's eval does this, the exporter and the runtime refuse
+//!    such a spec for now). Push `e_t` into the frame ring (capacity `L`).
 //! 2. **fusion** (eq. 2): `S_e += w_t·e_t`, `S_w += w_t`, `n += 1`. When `n == C` the window closes:
 //!    `h = S_e / max(S_w, FUSION_EPS)` is pushed into the dynamics ring (capacity `K`, oldest
 //!    dropped when full), and `S_e, S_w, n` reset to zero.
