@@ -305,6 +305,7 @@ pub fn tiny_spec() -> ModelSpec {
         conv_strides: heapless::Vec::from_slice(&[2, 2]).expect("2 ≤ 8"),
         encoder_head: dynamind_firmware_config::model::EncoderHead::Flatten,
         encoder_film: false,
+        proprio: dynamind_firmware_config::model::Proprio::None,
         action_horizon: 1,
         instruction_encoder: InstructionEncoder::HashV1,
     }

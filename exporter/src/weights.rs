@@ -2,7 +2,7 @@
 //! what the spec implies (CONTRACTS.md §2).
 
 use crate::ExportError;
-use dynamind_firmware_config::model::{ModelSpec, Variant, Weighting};
+use dynamind_firmware_config::model::{ModelSpec, Variant};
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -147,19 +147,10 @@ pub fn load_spec(run: &Path) -> Result<ModelSpec, ExportError> {
         file: file.clone(),
         message: e.to_string(),
     })?;
-    if matches!(spec.weighting, Weighting::Random | Weighting::RandomFrame) {
+    if let Some(e) = spec.not_deployable() {
         return Err(ExportError::Spec {
             file,
-            message: format!(
-                "weighting {:?} is for training ablations only; the runtime cannot run it (retrain with `learned` or `equal`)",
-                spec.weighting
-            ),
-        });
-    }
-    if spec.encoder_film {
-        return Err(ExportError::Spec {
-            file,
-            message: "encoder_film: this exporter does not build a frame graph conditioned on the instruction yet (train without FiLM to deploy)".into(),
+            message: format!("{}: cannot be deployed; allowed: {}", e.field, e.allowed),
         });
     }
     Ok(spec)

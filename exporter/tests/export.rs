@@ -410,16 +410,30 @@ fn specs_the_runtime_cannot_run_are_refused_by_name() {
         ..tiny_spec()
     }));
     assert!(matches!(e, ExportError::Spec { .. }), "{e}");
-    assert!(e.to_string().contains("RandomFrame"), "{e}");
-    let e = bad(write(ModelSpec {
-        encoder_film: true,
-        ..tiny_spec()
-    }));
-    assert!(matches!(e, ExportError::Spec { .. }), "{e}");
-    assert!(
-        e.to_string().contains(SPEC_FILE) && e.to_string().contains("encoder_film"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("weighting"), "{e}");
+    for (field, spec) in [
+        (
+            "encoder_film",
+            ModelSpec {
+                encoder_film: true,
+                ..tiny_spec()
+            },
+        ),
+        (
+            "proprio",
+            ModelSpec {
+                proprio: dynamind_firmware_config::model::Proprio::Input,
+                ..tiny_spec()
+            },
+        ),
+    ] {
+        let e = bad(write(spec));
+        assert!(matches!(e, ExportError::Spec { .. }), "{e}");
+        assert!(
+            e.to_string().contains(SPEC_FILE) && e.to_string().contains(field),
+            "{field}: {e}"
+        );
+    }
 }
 
 #[test]

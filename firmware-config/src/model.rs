@@ -26,7 +26,9 @@
 //!    (slot `i` holds the action taken after the frame in slot `i`; the newest frame's slot holds
 //!    zeros), `mask [1, L]` (1.0 for valid slots). Tokens are `[g, e_0, a_0, e_1, a_1, …]` with a
 //!    learned timestep embedding per slot, LayerNorm and a causal mask; `action [1, A]` is the
-//!    head's output at the newest frame token.
+//!    head's output at the newest frame token. With [`ModelSpec::proprio`] the act graph also
+//!    takes the arm's measured joint positions at this tick (see [`Proprio`]; the trainer's eval
+//!    does this, the exporter and the runtime refuse such a spec for now).
 //! 5. The action is `A = joints + 1` values: joint position targets in radians (absolute), then the
 //!    gripper logit (`> 0` = close). The joint targets aim `H = action_horizon` ticks ahead: the
 //!    tick's joint command is `c_t = c_{t−1} + (a_t − c_{t−1}) / H` ([`joint_command`]), with
@@ -121,6 +123,23 @@ pub enum EncoderHead {
     SpatialSoftmax,
 }
 
+/// What the action transformer knows of the arm's measured joint positions `p_t` (the joint
+/// feedback read at the tick of the newest frame, rad). Specs written before the field existed
+/// have [`Proprio::None`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Proprio {
+    /// Nothing: the arm's posture is known only from the images and the action history.
+    #[default]
+    None,
+    /// The newest frame token also gets `p_t·P` (tensor `actor.proprio`, `J → D`, no bias);
+    /// older frame tokens get nothing, so the actor cannot extrapolate a measured velocity.
+    Input,
+    /// [`Proprio::Input`], and the head's joint outputs are offsets: the act graph's joint
+    /// outputs are `p_t + head`, so the head predicts the step from where the arm is.
+    Residual,
+}
+
 /// The spatial-softmax grid of an `h × w` plane (`EncoderHead::SpatialSoftmax`), row-major: pixel
 /// `(i, j)` gives its centre `[x_j, y_i]` in `[-1, 1]`, `x_j = (2j + 1)/w − 1`, `y_i = (2i + 1)/h − 1`.
 pub fn keypoint_grid(h: usize, w: usize) -> impl Iterator<Item = [f32; 2]> {
@@ -171,6 +190,9 @@ pub struct ModelSpec {
     /// instruction embedding `q`. Specs written before the field existed have no FiLM.
     #[serde(default)]
     pub encoder_film: bool,
+    /// What the action transformer knows of the measured joint positions ([`Proprio`]).
+    #[serde(default)]
+    pub proprio: Proprio,
     /// Ticks ahead the act graph's joint outputs aim `H` (step 5 of the module docs): 1 means the
     /// outputs are this tick's joint targets, the meaning of every spec written before the field
     /// existed.
@@ -250,9 +272,37 @@ impl ModelSpec {
             conv_strides,
             encoder_head: EncoderHead::Flatten,
             encoder_film: false,
+            proprio: Proprio::None,
             action_horizon: 1,
             instruction_encoder: InstructionEncoder::HashV1,
         }
+    }
+
+    /// Why the exporter and the runtime cannot deploy this spec, if they cannot: the field and
+    /// the reason (the trainer trains and evaluates every spec that [`ModelSpec::validate`]
+    /// accepts). Both name the field in their error, the exporter with the spec file, the runtime
+    /// as `spec.{field}`.
+    pub fn not_deployable(&self) -> Option<SpecError> {
+        let e = |field, allowed| Some(SpecError { field, allowed });
+        if matches!(self.weighting, Weighting::Random | Weighting::RandomFrame) {
+            return e(
+                "weighting",
+                "learned or equal (random and random_frame are training/eval ablations; retrain to deploy)",
+            );
+        }
+        if self.encoder_film {
+            return e(
+                "encoder_film",
+                "false (no frame graph conditioned on the instruction is built yet; train without FiLM to deploy)",
+            );
+        }
+        if self.proprio != Proprio::None {
+            return e(
+                "proprio",
+                "none (no act graph takes the measured joints yet; train without proprio to deploy)",
+            );
+        }
+        None
     }
 
     /// Width of the action vector `A`.
@@ -612,6 +662,40 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn only_what_the_graphs_can_run_is_deployable() {
+        assert_eq!(spec().not_deployable(), None);
+        let mut s = spec();
+        s.weighting = Weighting::Equal;
+        assert_eq!(s.not_deployable(), None, "equal weighting runs");
+        for (field, s) in [
+            (
+                "weighting",
+                ModelSpec {
+                    weighting: Weighting::RandomFrame,
+                    ..spec()
+                },
+            ),
+            (
+                "encoder_film",
+                ModelSpec {
+                    encoder_film: true,
+                    ..spec()
+                },
+            ),
+            (
+                "proprio",
+                ModelSpec {
+                    proprio: Proprio::Residual,
+                    ..spec()
+                },
+            ),
+        ] {
+            s.validate().unwrap();
+            assert_eq!(s.not_deployable().map(|e| e.field), Some(field));
+        }
+    }
+
+    #[test]
     fn joint_command_steps_one_h_th_of_the_way() {
         let mut out = [0.0; 2];
         joint_command(&[1.0, -2.0, 9.0], &[0.2, 0.0], 4, &mut out);
@@ -632,12 +716,13 @@ pub(crate) mod tests {
     fn a_spec_written_before_the_newer_fields_keeps_its_meaning() {
         let mut v = serde_json::to_value(spec()).unwrap();
         let o = v.as_object_mut().unwrap();
-        for field in ["encoder_head", "encoder_film", "action_horizon"] {
+        for field in ["encoder_head", "encoder_film", "proprio", "action_horizon"] {
             assert!(o.remove(field).is_some(), "{field}");
         }
         let old: ModelSpec = serde_json::from_value(v).unwrap();
         assert_eq!(old.encoder_head, EncoderHead::Flatten);
         assert!(!old.encoder_film);
+        assert_eq!(old.proprio, Proprio::None);
         assert_eq!(old.action_horizon, 1);
     }
 

@@ -163,6 +163,7 @@ fn a_manifest_spec_the_runtime_cannot_run_is_refused_by_field() {
     for (field, value) in [
         ("weighting", serde_json::json!("random_frame")),
         ("encoder_film", serde_json::json!(true)),
+        ("proprio", serde_json::json!("residual")),
     ] {
         let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
         let path = fx.bundle.join("manifest.json");

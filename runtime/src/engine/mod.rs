@@ -19,8 +19,7 @@ use tick::{Graphs, TickReport, TickState, fill_mask};
 use crate::alloc_probe::tract_scope;
 use dynamind_firmware_config::MAX_JOINTS;
 use dynamind_firmware_config::model::{
-    DType, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, TensorInfo, Variant, Weighting,
-    io,
+    DType, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, TensorInfo, Variant, io,
 };
 use sha2::{Digest, Sha256};
 use std::borrow::Cow;
@@ -420,17 +419,11 @@ impl Engine {
             bundle: dir.to_path_buf(),
             message,
         };
-        if matches!(spec.weighting, Weighting::Random | Weighting::RandomFrame) {
+        if let Some(e) = spec.not_deployable() {
             return Err(berr(format!(
-                "spec.weighting {:?} is a training/eval ablation; the runtime runs only learned or equal weighting",
-                spec.weighting
+                "spec.{}: cannot be deployed; allowed: {}",
+                e.field, e.allowed
             )));
-        }
-        if spec.encoder_film {
-            return Err(berr(
-                "spec.encoder_film: this runtime has no frame graph conditioned on the instruction"
-                    .into(),
-            ));
         }
         let need = |role: GraphRole| {
             manifest
