@@ -47,7 +47,12 @@ fn main() -> anyhow::Result<()> {
         );
         let mut prev = ep.start_joints().to_vec();
         for t in 0..ep.steps {
-            let rec = st.step(&ep.frames[t * px..(t + 1) * px]).remove(0);
+            let rec = st
+                .step(
+                    &ep.frames[t * px..(t + 1) * px],
+                    &ep.joints[t * j..(t + 1) * j],
+                )
+                .remove(0);
             let want = &ep.actions[t * a..(t + 1) * a];
             let d_exp: Vec<f32> = (0..j).map(|k| want[k] - prev[k]).collect();
             let d_pol: Vec<f32> = (0..j).map(|k| rec.command[k] - prev[k]).collect();

@@ -2,11 +2,18 @@
 //! print, per tick, the policy's joint commands and gripper logit, the measured joints, and the
 //! end-effector distance to the target block.
 //!
+//! With `EVERY = 0` nothing is printed per tick; instead, a shadow expert resumed from the
+//! policy's last command says each tick what the demonstrator would command from there, and the
+//! summary gives, per tick range and for succeeded / failed episodes, the mean length of the
+//! policy's and the expert's joint step, their cosine, and the share of ticks the policy all but
+//! stands still (step < 0.005 rad) where the expert would move.
+//!
 //! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
 
 use burn::tensor::Device;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
+use dynamind_sim::expert::Expert;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
@@ -26,6 +33,9 @@ fn main() -> anyhow::Result<()> {
     let cfg = dynamind_sim::default_config();
     let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
     let px = 3 * 64 * 64;
+    // [succeeded?][tick range] → (ticks, |policy step|, |expert step|, cosine, stalls)
+    const RANGES: [usize; 5] = [0, 5, 10, 20, 40];
+    let mut acc = [[(0usize, 0f64, 0f64, 0f64, 0usize, 0usize); RANGES.len()]; 2];
     for i in 0..n as u64 {
         let s = derive_seed(1000, 1000 * fi + i);
         let mut rng = SimRng::new(s);
@@ -34,7 +44,17 @@ fn main() -> anyhow::Result<()> {
         let q = embed_instruction(&task.instruction(p), usize::from(spec.embed_dim));
         let mut env = Env::new(&cfg, &task, s, Camera::new(64, 64));
         let start = env.world().joint_positions().to_vec();
-        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
+        let mut st = Stepper::new(
+            &model,
+            &spec,
+            std::slice::from_ref(&q),
+            std::slice::from_ref(&start),
+            &dev,
+            0,
+        );
+        let mut shadow = Expert::new(&task, derive_seed(s, 3));
+        let mut last = start.clone();
+        let mut ticks = Vec::new();
         let mut img = vec![0u8; px];
         let mut e0: Vec<f32> = Vec::new();
         // Closest approach to the target block and to any other block: tells "went to the wrong
@@ -43,7 +63,7 @@ fn main() -> anyhow::Result<()> {
         println!("== episode {i}: {}", task.instruction(p));
         while !env.done() {
             env.observe(&mut img);
-            let rec = st.step(&img).remove(0);
+            let rec = st.step(&img, env.world().joint_positions()).remove(0);
             if e0.is_empty() {
                 e0 = rec.embedding.clone();
             }
@@ -62,7 +82,17 @@ fn main() -> anyhow::Result<()> {
                     min_other = min_other.min(d);
                 }
             }
-            if env.steps().is_multiple_of(every) {
+            shadow.resume_from(&last);
+            let expert = shadow.act(w);
+            let j = last.len();
+            let ps: Vec<f32> = (0..j).map(|k| rec.command[k] - last[k]).collect();
+            let es: Vec<f32> = (0..j).map(|k| expert[k] - last[k]).collect();
+            let nrm2 = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let (pn, en) = (nrm2(&ps), nrm2(&es));
+            let cos = ps.iter().zip(&es).map(|(a, b)| a * b).sum::<f32>() / (pn * en).max(1e-9);
+            ticks.push((env.steps(), pn, en, cos));
+            last.copy_from_slice(&rec.command[..j]);
+            if every > 0 && env.steps().is_multiple_of(every) {
                 println!(
                     "t {:3} act [{}] grip {:+.2} q [{}] ee-block {:.3} m carried {:?} w {:.2} cos(e_t,e_0) {:.3}",
                     env.steps(),
@@ -85,11 +115,43 @@ fn main() -> anyhow::Result<()> {
             }
             env.step(&rec.command)?;
         }
+        let ok = usize::from(env.success());
+        for (t, pn, en, cos) in ticks {
+            let r = RANGES.iter().rposition(|&r0| t >= r0).unwrap();
+            let a = &mut acc[ok][r];
+            a.0 += 1;
+            a.1 += f64::from(pn);
+            a.2 += f64::from(en);
+            if en > 1e-4 {
+                a.3 += f64::from(cos);
+                a.5 += 1;
+            }
+            a.4 += usize::from(pn < 0.005 && en > 0.005);
+        }
         println!(
             "success {} after {} ticks; closest approach: target block {min_target:.3} m, other blocks {min_other:.3} m",
             env.success(),
             env.steps()
         );
+    }
+    for (ok, name) in [(1, "succeeded"), (0, "failed")] {
+        println!(
+            "== {name} episodes: ticks from | n | |policy step| | |expert step| | cos | stalled"
+        );
+        for (r, a) in acc[ok].iter().enumerate() {
+            if a.0 > 0 {
+                let n = a.0 as f64;
+                println!(
+                    "   {:3}+ | {:5} | {:.4} | {:.4} | {:+.3} | {:.0} %",
+                    RANGES[r],
+                    a.0,
+                    a.1 / n,
+                    a.2 / n,
+                    a.3 / a.5.max(1) as f64,
+                    100.0 * a.4 as f64 / n
+                );
+            }
+        }
     }
     Ok(())
 }

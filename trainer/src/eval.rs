@@ -80,6 +80,7 @@ pub fn run_episodes(
         .collect();
     let mut stepper = Stepper::new(model, spec, qs, &starts, device, seed);
     let mut images = vec![0u8; envs.len() * px];
+    let mut joints = Vec::with_capacity(envs.len() * (spec.action_dim() - 1));
     let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
     for tick in 0..max {
         if envs.iter().all(Env::done) {
@@ -91,7 +92,11 @@ pub fn run_episodes(
                 env.observe(&mut images[i * px..(i + 1) * px]);
             }
         }
-        let recs = stepper.step(&images);
+        joints.clear();
+        for env in envs.iter() {
+            joints.extend_from_slice(env.world().joint_positions());
+        }
+        let recs = stepper.step(&images, &joints);
         for (env, rec) in envs.iter_mut().zip(&recs) {
             if !env.done() {
                 env.step(&rec.command).map_err(|e| e.to_string())?;
@@ -217,7 +222,7 @@ pub fn record_dagger(
                     let start = [w.joint_positions().to_vec()];
                     Stepper::new(model, spec, &q, &start, device, ep_seed)
                 });
-                out.copy_from_slice(&st.step(img)[0].command);
+                out.copy_from_slice(&st.step(img, w.joint_positions())[0].command);
             },
         );
         if let Some(t) = ep.actions.iter().position(|v| !v.is_finite()) {
@@ -345,7 +350,9 @@ mod tests {
             for t in 0..4 {
                 env.observe(&mut img);
                 assert_eq!(ep.frame(t), &img[..], "episode {i} tick {t}");
-                let cmd = st.step(&img)[0].command.clone();
+                let cmd = st.step(&img, env.world().joint_positions())[0]
+                    .command
+                    .clone();
                 assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
                 env.step(&cmd).unwrap();
             }

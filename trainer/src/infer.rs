@@ -9,7 +9,9 @@ use crate::losses::{host, tensor};
 use crate::model::{DynaMind, pick_per_row};
 use crate::rng::Rng;
 use burn::tensor::Device;
-use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting, joint_command};
+use dynamind_firmware_config::model::{
+    FUSION_EPS, ModelSpec, Proprio, Variant, Weighting, joint_command,
+};
 use std::collections::VecDeque;
 
 /// What one reason call saw and produced (for the golden file).
@@ -42,6 +44,9 @@ pub struct TickRecord {
     pub actions: Vec<f32>,
     /// `mask [L]`.
     pub mask: Vec<f32>,
+    /// `proprio [L, J]`: the measured joints in the newest frame's slot, zeros elsewhere (empty
+    /// without `ModelSpec::proprio`).
+    pub proprio: Vec<f32>,
     /// `action [A]` (gripper as the logit).
     pub action: Vec<f32>,
     /// The command this tick sends and feeds back into the action ring: the joint command of
@@ -130,9 +135,10 @@ impl<'m> Stepper<'m> {
         row.last.copy_from_slice(last);
     }
 
-    /// One control tick for every row: `images` is u8 `[N, 3, H, W]`. Returns the `N` actions
-    /// (`[A]` each, gripper as the logit) and what each graph saw.
-    pub fn step(&mut self, images: &[u8]) -> Vec<TickRecord> {
+    /// One control tick for every row: `images` is u8 `[N, 3, H, W]`, `joints` `[N, J]` the arm's
+    /// measured joint positions at the tick (read only with `ModelSpec::proprio`). Returns the
+    /// `N` actions (`[A]` each, gripper as the logit) and what each graph saw.
+    pub fn step(&mut self, images: &[u8], joints: &[f32]) -> Vec<TickRecord> {
         let s = &self.spec;
         let (d, c, k, l, a) = (
             usize::from(s.embed_dim),
@@ -145,6 +151,8 @@ impl<'m> Stepper<'m> {
         let n = self.rows.len();
         let px = 3 * h * w;
         assert_eq!(images.len(), n * px, "one [3, H, W] image per row");
+        let j = a - 1;
+        assert_eq!(joints.len(), n * j, "one [J] joint reading per row");
         let dev = &self.device;
 
         // 1. frame graph.
@@ -256,6 +264,8 @@ impl<'m> Stepper<'m> {
         let mut frames = vec![0.0; n * l * d];
         let mut actions = vec![0.0; n * l * a];
         let mut mask = vec![0.0; n * l];
+        let with_proprio = s.proprio != Proprio::None;
+        let mut proprio = vec![0.0; if with_proprio { n * l * j } else { 0 }];
         let mut newest = Vec::with_capacity(n);
         for (i, row) in self.rows.iter().enumerate() {
             goal.extend_from_slice(&row.goal);
@@ -264,12 +274,18 @@ impl<'m> Stepper<'m> {
                 actions[(i * l + slot) * a..(i * l + slot + 1) * a].copy_from_slice(u);
                 mask[i * l + slot] = 1.0;
             }
-            newest.push(row.frames.len() - 1);
+            let nf = row.frames.len();
+            if with_proprio {
+                proprio[(i * l + nf - 1) * j..(i * l + nf) * j]
+                    .copy_from_slice(&joints[i * j..(i + 1) * j]);
+            }
+            newest.push(nf - 1);
         }
         let out = self.model.actor.forward(
             tensor(goal.clone(), [n, d], dev),
             tensor(frames.clone(), [n, l, d], dev),
             tensor(actions.clone(), [n, l, a], dev),
+            with_proprio.then(|| tensor(proprio.clone(), [n, l, j], dev)),
         );
         let act = host(pick_per_row(out, &newest));
 
@@ -287,6 +303,9 @@ impl<'m> Stepper<'m> {
             rec.frames = frames[i * l * d..(i + 1) * l * d].to_vec();
             rec.actions = actions[i * l * a..(i + 1) * l * a].to_vec();
             rec.mask = mask[i * l..(i + 1) * l].to_vec();
+            if with_proprio {
+                rec.proprio = proprio[i * l * j..(i + 1) * l * j].to_vec();
+            }
             rec.action = raw.to_vec();
             rec.command = taken;
         }
@@ -319,8 +338,12 @@ mod tests {
         // (L = 4) and the dynamics ring (K = 4 windows of C = 2) have wrapped, and with an action
         // horizon (the ring then holds the commands, not the raw outputs).
         for horizon in [1, 3] {
-            step_by_step_at(horizon);
+            step_by_step_at(horizon, Proprio::None);
         }
+        // With the measured joints: the newest slot alone carries them, into the token and (with
+        // `Residual`) onto the joint outputs.
+        step_by_step_at(1, Proprio::Input);
+        step_by_step_at(3, Proprio::Residual);
     }
 
     #[test]
@@ -349,7 +372,8 @@ mod tests {
         let mut st = Stepper::new(&model, &spec, &qs, &starts, &dev, 0);
         let px = 3 * 32 * 32;
         let image = &eps[0].frames[..px];
-        let recs = st.step(&[image, image].concat());
+        let j = starts[0].len();
+        let recs = st.step(&[image, image].concat(), &vec![0.0; 2 * j]);
         for (r, q) in recs.iter().zip(&qs) {
             let one = host(model.encoder.forward(
                 tensor(
@@ -389,9 +413,9 @@ mod tests {
         let start = ep.start_joints().to_vec();
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let px = 3 * 32 * 32;
-        st.step(&ep.frames[..px]);
+        st.step(&ep.frames[..px], &ep.joints[..2]);
         st.force_command(0, &[0.0; 3], &[0.5, -0.5]);
-        let r = st.step(&ep.frames[px..2 * px]).remove(0);
+        let r = st.step(&ep.frames[px..2 * px], &ep.joints[2..4]).remove(0);
         assert_eq!(
             &r.actions[..3],
             &[0.0; 3],
@@ -402,9 +426,10 @@ mod tests {
         }
     }
 
-    fn step_by_step_at(horizon: u8) {
+    fn step_by_step_at(horizon: u8, proprio: Proprio) {
         let spec = ModelSpec {
             action_horizon: horizon,
+            proprio,
             ..tiny_spec()
         };
         let (d, c, l, a) = (16, 2, 4, 3);
@@ -415,8 +440,15 @@ mod tests {
         let start = ep.start_joints().to_vec();
         let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
         let px = 3 * 32 * 32;
+        let j = a - 1;
         let recs: Vec<TickRecord> = (0..ep.steps)
-            .map(|t| st.step(&ep.frames[t * px..(t + 1) * px]).remove(0))
+            .map(|t| {
+                st.step(
+                    &ep.frames[t * px..(t + 1) * px],
+                    &ep.joints[t * j..(t + 1) * j],
+                )
+                .remove(0)
+            })
             .collect();
 
         let pixels = tensor(
@@ -469,10 +501,19 @@ mod tests {
                 acts[s * a..(s + 1) * a].copy_from_slice(&recs[st0 + s].command);
             }
             close(&r.actions, &acts, "actions ring");
+            let mut joints = vec![0.0; l * j];
+            joints[(nf - 1) * j..nf * j].copy_from_slice(&ep.joints[t * j..(t + 1) * j]);
+            let with = proprio != Proprio::None;
+            close(
+                &r.proprio,
+                if with { &joints } else { &[] },
+                "proprio input",
+            );
             let out = host(model.actor.forward(
                 tensor(r.goal.clone(), [1, d], &dev),
                 tensor(frames[..].to_vec(), [1, l, d], &dev),
                 tensor(acts, [1, l, a], &dev),
+                with.then(|| tensor(joints, [1, l, j], &dev)),
             ));
             close(
                 &r.action,

@@ -8,7 +8,7 @@ use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig, Pa
 use burn::tensor::activation::{relu, sigmoid, softmax};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use dynamind_firmware_config::model::{
-    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Variant, keypoint_grid,
+    CONV_KERNEL, CONV_PADDING, EncoderHead, ModelSpec, Proprio, Variant, keypoint_grid,
 };
 
 /// Value added to attention logits that a token may not see (CONTRACTS §2).
@@ -304,6 +304,11 @@ pub struct Actor {
     pub frame_proj: Linear,
     /// `u_i = a_i·W + b + timestep_i`.
     pub action_proj: Linear,
+    /// `p_i·P` added to frame token `i` (`J → D`, no bias; `ModelSpec::proprio`, absent without).
+    pub proprio: Option<Linear>,
+    /// `Proprio::Residual`: the head's joint outputs are offsets from the proprio input.
+    #[module(skip)]
+    pub residual: bool,
     /// Learned timestep embedding per slot `[L, D]`.
     pub timestep: Param<Tensor<2>>,
     /// Input LayerNorm over the whole token sequence.
@@ -324,6 +329,12 @@ impl Actor {
             goal_proj: linear(d, d, device),
             frame_proj: linear(d, d, device),
             action_proj: linear(spec.action_dim(), d, device),
+            proprio: (spec.proprio != Proprio::None).then(|| {
+                LinearConfig::new(usize::from(spec.joints), d)
+                    .with_bias(false)
+                    .init(device)
+            }),
+            residual: spec.proprio == Proprio::Residual,
             timestep: Initializer::Normal {
                 mean: 0.0,
                 std: 0.02,
@@ -336,20 +347,54 @@ impl Actor {
         }
     }
 
-    /// `goal [B, D]`, `frames [B, L, D]`, `actions [B, L, A]` → head output at every frame token
-    /// `[B, L, A]` (slot `i` is the action after frame `i`; causal, so it never sees `actions[i..]`).
-    pub fn forward(&self, goal: Tensor<2>, frames: Tensor<3>, actions: Tensor<3>) -> Tensor<3> {
-        self.head.forward(self.hidden(goal, frames, actions))
+    /// `goal [B, D]`, `frames [B, L, D]`, `actions [B, L, A]` and, with `ModelSpec::proprio`,
+    /// `proprio [B, L, J]` → the action at every frame token `[B, L, A]` (slot `i` is the action
+    /// after frame `i`; causal, so it never sees `actions[i..]`). `proprio` slot `i` holds the
+    /// measured joints at frame `i`; training and inference fill only the newest frame's slot
+    /// (zeros elsewhere, so older tokens get nothing).
+    pub fn forward(
+        &self,
+        goal: Tensor<2>,
+        frames: Tensor<3>,
+        actions: Tensor<3>,
+        proprio: Option<Tensor<3>>,
+    ) -> Tensor<3> {
+        let h = self.hidden(goal, frames, actions, proprio.clone());
+        self.act(h, proprio)
+    }
+
+    /// The head on a state from [`Actor::hidden`] (`[.., D]`), plus, with `Proprio::Residual`, the
+    /// proprio input on the joint outputs (`[.., J]`, the gripper logit untouched).
+    pub fn act<const N: usize>(&self, state: Tensor<N>, proprio: Option<Tensor<N>>) -> Tensor<N> {
+        let out = self.head.forward(state);
+        match proprio {
+            Some(p) if self.residual => {
+                let mut dims = p.dims();
+                dims[N - 1] = 1;
+                let gripper = Tensor::zeros(dims, &p.device());
+                out + Tensor::cat(vec![p, gripper], N - 1)
+            }
+            _ => out,
+        }
     }
 
     /// The final-LayerNorm state at each frame token, `[B, L, D]`: what [`Actor::forward`] feeds
     /// its head (the head acts per token, so reading it here is the same computation).
-    pub fn hidden(&self, goal: Tensor<2>, frames: Tensor<3>, actions: Tensor<3>) -> Tensor<3> {
+    pub fn hidden(
+        &self,
+        goal: Tensor<2>,
+        frames: Tensor<3>,
+        actions: Tensor<3>,
+        proprio: Option<Tensor<3>>,
+    ) -> Tensor<3> {
         let [b, l, d] = frames.dims();
         let device = frames.device();
         let gp = self.goal_proj.forward(goal).reshape([b, 1, d]);
         let ts = self.timestep.val().slice_dim(0, 0..l).unsqueeze::<3>();
-        let f = self.frame_proj.forward(frames) + ts.clone();
+        let mut f = self.frame_proj.forward(frames) + ts.clone();
+        if let (Some(pp), Some(p)) = (&self.proprio, proprio) {
+            f = f + pp.forward(p);
+        }
         let u = self.action_proj.forward(actions) + ts;
         // Interleave: stack on a new axis 2 → [B, L, 2, D] → [B, 2L, D] = f_0, u_0, f_1, u_1, …
         let fu = Tensor::stack::<4>(vec![f, u], 2).reshape([b, 2 * l, d]);
@@ -556,6 +601,7 @@ mod tests {
                 g.clone(),
                 tensor(f.to_vec(), [1, l, d], &dev),
                 tensor(u.to_vec(), [1, l, a], &dev),
+                None,
             ))
         };
         let (o1, o2) = (run(&f1, &u1), run(&f2, &u2));
@@ -624,6 +670,73 @@ mod tests {
         let want = host(enc.fc.forward(tensor(head_in, [n, flat], &dev)));
         for (g, w) in got.iter().zip(&want) {
             assert!((g - w).abs() < 1e-5, "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn proprio_reaches_only_the_newest_token_and_residual_outputs_are_offsets_from_it() {
+        let _serial = crate::serial_test();
+        let dev = Device::flex();
+        let base = tiny_spec();
+        let (d, l, a) = (16, 4, 3);
+        let j = a - 1;
+        let goal = || tensor(vec![0.3; d], [1, d], &dev);
+        let frames = || {
+            tensor(
+                (0..l * d).map(|i| (i as f32 * 0.37).sin()).collect(),
+                [1, l, d],
+                &dev,
+            )
+        };
+        let actions = || tensor(vec![0.1; l * a], [1, l, a], &dev);
+        // Measured joints in slot 2 (the newest of three frames).
+        let joints = |p: [f32; 2]| {
+            let mut v = vec![0.0; l * j];
+            v[2 * j..3 * j].copy_from_slice(&p);
+            tensor(v, [1, l, j], &dev)
+        };
+        let input = DynaMind::new(
+            &ModelSpec {
+                proprio: Proprio::Input,
+                ..base.clone()
+            },
+            &dev,
+            5,
+        );
+        let run = |m: &DynaMind, p: Option<Tensor<3>>| {
+            host(m.actor.forward(goal(), frames(), actions(), p))
+        };
+        // No bias: an all-zero input is no input.
+        let none = run(&input, None);
+        assert_eq!(run(&input, Some(joints([0.0, 0.0]))), none);
+        let moved = run(&input, Some(joints([0.8, -0.4])));
+        assert_eq!(moved[..2 * a], none[..2 * a], "slots 0, 1 never see slot 2");
+        let change: f32 = (2 * a..3 * a).map(|i| (moved[i] - none[i]).abs()).sum();
+        assert!(
+            change > 1e-3,
+            "the newest slot's action depends on p ({change})"
+        );
+
+        // Residual: with P silenced the state ignores p, so the joint outputs move by exactly p.
+        let mut res = DynaMind::new(
+            &ModelSpec {
+                proprio: Proprio::Residual,
+                ..base
+            },
+            &dev,
+            5,
+        );
+        let pp = res.actor.proprio.as_mut().unwrap();
+        pp.weight = Param::from_tensor(Tensor::zeros([j, d], &dev));
+        let at0 = run(&res, Some(joints([0.0, 0.0])));
+        let at = run(&res, Some(joints([0.8, -0.4])));
+        for (i, want) in [(2 * a, 0.8), (2 * a + 1, -0.4), (2 * a + 2, 0.0)] {
+            assert!(
+                (at[i] - at0[i] - want).abs() < 1e-5,
+                "output {i}: {} − {} ≠ {want}",
+                at[i],
+                at0[i]
+            );
         }
     }
 

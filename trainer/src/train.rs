@@ -16,7 +16,7 @@ use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
-use dynamind_firmware_config::model::{ModelSpec, Variant, Weighting};
+use dynamind_firmware_config::model::{ModelSpec, Proprio, Variant, Weighting};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -423,6 +423,10 @@ pub fn batch_losses(
         ticks.extend(el.into_iter().map(|tau| (bi, tau)));
     }
     let m = ticks.len();
+    let j = a - 1;
+    let proprio = s.proprio != Proprio::None;
+    // `[M, L, J]`: the measured joints at the newest frame, in its slot only (model docs step 4).
+    let mut proprio_in = vec![0.0; if proprio { m * l * j } else { 0 }];
     let mut frame_idx = Vec::with_capacity(m * l);
     let mut act_in = vec![0.0; m * l * a];
     let mut target = Vec::with_capacity(m * a);
@@ -449,6 +453,11 @@ pub fn batch_losses(
         }
         target.extend_from_slice(&batch.targets[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
         newest.push(nf - 1);
+        if proprio {
+            let src = (bi * t + tau) * j;
+            proprio_in[(r * l + nf - 1) * j..(r * l + nf) * j]
+                .copy_from_slice(&batch.joints[src..src + j]);
+        }
         // Hybrid assignment: rows 0..B(W+1) are predictions, then B·W ground-truth windows.
         let nh = (tau + 1) / c;
         let gt_ok = nh < nw && win_valid[bi * nw + nh] > 0.0;
@@ -486,9 +495,13 @@ pub fn batch_losses(
         let frames = e
             .select(0, index_tensor(&frame_idx, device))
             .reshape([m, l, d]);
-        let hidden = model
-            .actor
-            .hidden(goal, frames, tensor(act_in, [m, l, a], device));
+        let proprio_in = proprio.then(|| tensor(proprio_in, [m, l, j], device));
+        let hidden = model.actor.hidden(
+            goal,
+            frames,
+            tensor(act_in, [m, l, a], device),
+            proprio_in.clone(),
+        );
         let state = pick_per_row(hidden, &newest); // [M, D]
         if let (Some(aux), true) = (&net.aux, lw.target_aux > 0.0) {
             // The actor's state at the tick → where the named block is in the image.
@@ -508,7 +521,9 @@ pub fn batch_losses(
                 )
                 .mul_scalar(lw.target_aux);
         }
-        let pred = model.actor.head.forward(state);
+        let pred = model
+            .actor
+            .act(state, proprio_in.map(|p| pick_per_row(p, &newest)));
         let weights =
             action_tick_weights(&ticks, &batch.at_start, c, cfg.first_window_action_weight);
         action_losses(
@@ -1081,6 +1096,7 @@ mod tests {
             Tensor::ones([1, d], dev),
             Tensor::ones([1, l, d], dev),
             Tensor::zeros([1, l, a], dev),
+            None,
         );
         (host(e), host(act))
     }

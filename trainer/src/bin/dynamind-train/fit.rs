@@ -3,7 +3,7 @@
 use anyhow::{Context, bail};
 use burn::tensor::Device;
 use clap::{Args, ValueEnum};
-use dynamind_firmware_config::model::{EncoderHead, Variant, Weighting};
+use dynamind_firmware_config::model::{EncoderHead, Proprio, Variant, Weighting};
 use dynamind_trainer::data::{Episode, embed_instruction, load_dataset};
 use dynamind_trainer::files::{
     CONFIG_FILE, GOLDEN_FILE, GoldenEpisode, MODEL_FILE, SPEC_FILE, load_model, save_model,
@@ -42,6 +42,13 @@ enum WeightingArg {
 enum HeadArg {
     Flatten,
     SpatialSoftmax,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ProprioArg {
+    None,
+    Input,
+    Residual,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -85,6 +92,11 @@ pub struct FitArgs {
     /// model trains and evaluates here; the exporter does not export it yet.
     #[arg(long)]
     encoder_film: bool,
+    /// What the action transformer knows of the measured joints: `input` adds them to the newest
+    /// frame token, `residual` also makes the joint outputs offsets from them. Such a model trains
+    /// and evaluates here; the exporter does not export it yet.
+    #[arg(long, value_enum)]
+    proprio: Option<ProprioArg>,
     /// Output channels of the conv layers, comma-separated (with --conv-strides).
     #[arg(long, value_delimiter = ',')]
     conv_channels: Option<Vec<u16>>,
@@ -205,6 +217,13 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if a.encoder_film {
         cfg.spec.encoder_film = true;
+    }
+    if let Some(p) = a.proprio {
+        cfg.spec.proprio = match p {
+            ProprioArg::None => Proprio::None,
+            ProprioArg::Input => Proprio::Input,
+            ProprioArg::Residual => Proprio::Residual,
+        };
     }
     if let Some(c) = &a.conv_channels {
         cfg.spec.conv_channels = heapless::Vec::from_slice(c)
@@ -484,8 +503,15 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
             &device,
             cfg.seed,
         );
+        let j = cfg.spec.action_dim() - 1;
         let recs = (0..ticks)
-            .map(|t| st.step(&ep.frames[t * px..(t + 1) * px]).remove(0))
+            .map(|t| {
+                st.step(
+                    &ep.frames[t * px..(t + 1) * px],
+                    &ep.joints[t * j..(t + 1) * j],
+                )
+                .remove(0)
+            })
             .collect();
         golden.push(GoldenEpisode {
             instruction: ep.instruction.clone(),
