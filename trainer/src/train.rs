@@ -804,6 +804,88 @@ impl Trainer {
         }
     }
 
+    /// Save what encoder pre-training produced — the encoder and the read-out heads — with the
+    /// key of everything that determined it (`dir/pretrained.bpk`, `dir/pretrained.json`), so
+    /// other runs of the same seed and encoder can start from it ([`Trainer::load_pretrained`]).
+    /// Call it right after [`Trainer::pretrain_encoder`]: it draws nothing (every encoder
+    /// parameter has been used, the read-outs start from zeros).
+    pub fn save_pretrained(&self, dir: &Path, key: &PretrainKey) -> Result<(), FileError> {
+        let file = dir.join(PRETRAINED_FILE);
+        let net = self.net();
+        Pretrained {
+            encoder: net.model.encoder.clone(),
+            aux: net.aux.clone(),
+        }
+        .save_file(&file)
+        .map_err(|x| FileError {
+            file: file.with_extension("bpk"),
+            message: x.to_string(),
+        })?;
+        write_json(&dir.join(PRETRAINED_KEY_FILE), key)
+    }
+
+    /// Start a fresh run from another run's pre-trained encoder and read-outs (written by
+    /// [`Trainer::save_pretrained`] in `dir`) instead of pre-training: the run then continues
+    /// bit for bit as if it had pre-trained itself. Refused, naming the first differing field,
+    /// unless `dir`'s key equals `key`.
+    pub fn load_pretrained(&mut self, dir: &Path, key: &PretrainKey) -> Result<(), FileError> {
+        let key_file = dir.join(PRETRAINED_KEY_FILE);
+        let e = |file: &Path, message: String| FileError {
+            file: file.to_path_buf(),
+            message,
+        };
+        let text = std::fs::read_to_string(&key_file).map_err(|x| {
+            e(
+                &key_file,
+                format!("cannot read: {x} (was the run pre-trained?)"),
+            )
+        })?;
+        let theirs: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|x| e(&key_file, format!("line {}: {x}", x.line())))?;
+        let ours = serde_json::to_value(key).expect("the key serialises");
+        if let Some(field) = first_difference(&theirs, &ours) {
+            return Err(e(
+                &key_file,
+                format!(
+                    "`{field}` is {} there but {} here: that pre-training is not this run's",
+                    theirs.get(&field).unwrap_or(&serde_json::Value::Null),
+                    ours.get(&field).unwrap_or(&serde_json::Value::Null)
+                ),
+            ));
+        }
+        let cfg = &self.cfg;
+        let net = self.net.take().expect("model present between steps");
+        // Draw every initial weight in the order pre-training does — the encoder's at its first
+        // forward pass, the rest when its optimiser first visits the model — with a step that
+        // changes nothing (learning rate 0), so the policy's weights are what they would have been.
+        let (h, w) = (
+            usize::from(cfg.spec.image_height),
+            usize::from(cfg.spec.image_width),
+        );
+        let d = usize::from(cfg.spec.embed_dim);
+        let emb = net.model.encoder.forward(
+            Tensor::zeros([1, 3, h, w], &self.device),
+            Tensor::zeros([1, d], &self.device),
+        );
+        let grads = GradientsParams::from_grads(emb.sum().backward(), &net);
+        let mut optim = AdamWConfig::new()
+            .with_weight_decay(cfg.weight_decay)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+            .init();
+        let mut net = optim.step(0.0, net, grads);
+        let file = dir.join(PRETRAINED_FILE).with_extension("bpk");
+        let loaded = Pretrained {
+            encoder: net.model.encoder,
+            aux: net.aux,
+        }
+        .try_load_file(&file);
+        let loaded = loaded.map_err(|x| e(&file, x.to_string()))?;
+        net.model.encoder = loaded.encoder;
+        net.aux = loaded.aux;
+        self.net = Some(net);
+        Ok(())
+    }
+
     /// Run one optimisation step; returns its log row.
     pub fn step(&mut self, episodes: &[Episode]) -> LogRow {
         let t0 = std::time::Instant::now();
@@ -914,6 +996,86 @@ impl Trainer {
         tr.rng = state.rng;
         Ok(tr)
     }
+}
+
+/// Encoder pre-training's output inside a run directory (`.bpk` added), and its key.
+pub const PRETRAINED_FILE: &str = "pretrained";
+/// The [`PretrainKey`] of [`PRETRAINED_FILE`].
+pub const PRETRAINED_KEY_FILE: &str = "pretrained.json";
+
+/// What pre-training trains ([`Trainer::save_pretrained`]).
+#[derive(Module, Debug)]
+struct Pretrained {
+    encoder: crate::model::Encoder,
+    aux: Option<AuxHeads>,
+}
+
+/// Everything that determines encoder pre-training's result: the data, the seed, the encoder's
+/// and read-outs' shapes, and the pre-training settings. Runs that differ only in the policy
+/// (variant, weighting, window, actor, policy losses) share a key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainKey {
+    /// The data set as given to `fit --data`.
+    pub data: String,
+    /// Episodes and frames used from it.
+    pub episodes: usize,
+    /// Frames in those episodes.
+    pub frames: usize,
+    /// Training seed (initial weights and the pre-training's sampling).
+    pub seed: u64,
+    /// `embed_dim`, image size, joints, conv stack, encoder head, FiLM, instruction encoder.
+    pub encoder: serde_json::Value,
+    /// `encoder_pretrain_steps`, `encoder_pretrain_frames`.
+    pub steps: usize,
+    /// Frames per pre-training step.
+    pub batch_frames: usize,
+    /// Learning rate, weight decay, gradient clip.
+    pub optimiser: [f64; 3],
+    /// The frame read-outs' weights: blocks, joints, target.
+    pub read_outs: [f32; 3],
+}
+
+impl PretrainKey {
+    /// The key of `cfg`'s pre-training on `episodes` of data set `data`.
+    pub fn new(cfg: &TrainConfig, data: &str, episodes: &[Episode]) -> Self {
+        let s = &cfg.spec;
+        let lw = &cfg.loss_weights;
+        PretrainKey {
+            data: data.to_string(),
+            episodes: episodes.len(),
+            frames: episodes.iter().map(|e| e.steps).sum(),
+            seed: cfg.seed,
+            encoder: serde_json::json!({
+                "embed_dim": s.embed_dim,
+                "image": [s.image_height, s.image_width],
+                "joints": s.joints,
+                "conv_channels": s.conv_channels,
+                "conv_strides": s.conv_strides,
+                "encoder_head": s.encoder_head,
+                "encoder_film": s.encoder_film,
+                "instruction_encoder": s.instruction_encoder,
+            }),
+            steps: cfg.encoder_pretrain_steps,
+            batch_frames: cfg.encoder_pretrain_frames,
+            optimiser: [
+                cfg.lr,
+                f64::from(cfg.weight_decay),
+                f64::from(cfg.grad_clip),
+            ],
+            read_outs: [lw.blocks_aux, lw.joints_aux, lw.frame_target_aux],
+        }
+    }
+}
+
+/// The first top-level field whose value differs between two JSON objects.
+fn first_difference(a: &serde_json::Value, b: &serde_json::Value) -> Option<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else {
+        return Some("(the whole key)".into());
+    };
+    b.keys()
+        .chain(a.keys())
+        .find(|k| a.get(*k) != b.get(*k))
+        .cloned()
 }
 
 #[cfg(test)]
@@ -1213,6 +1375,50 @@ mod tests {
         assert_eq!(before.1, after.1, "the actor is not touched");
         assert_eq!(tr.rng, rng, "the policy's sampling stream is not touched");
         assert_eq!(tr.step, 0, "pre-training steps are not policy steps");
+    }
+
+    #[test]
+    fn a_run_started_from_a_shared_pretraining_continues_as_if_it_had_pretrained_itself() {
+        let _serial = crate::serial_test();
+        let (mut cfg, eps) = tiny_run(3);
+        cfg.encoder_pretrain_steps = 20;
+        cfg.encoder_pretrain_frames = 16;
+        cfg.loss_weights.joints_aux = 1.0;
+        let key = PretrainKey::new(&cfg, "synthetic", &eps);
+        let dir = tempfile::tempdir().unwrap();
+        let mut own = Trainer::new(cfg.clone(), &eps);
+        own.pretrain_encoder(&eps, |_, _| {});
+        own.save_pretrained(dir.path(), &key).unwrap();
+        let want: Vec<LogRow> = (0..3).map(|_| own.step(&eps)).collect();
+
+        let mut shared = Trainer::new(cfg.clone(), &eps);
+        shared.load_pretrained(dir.path(), &key).unwrap();
+        let got: Vec<LogRow> = (0..3).map(|_| shared.step(&eps)).collect();
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!((g.total, g.aux), (w.total, w.aux), "step {}", g.step);
+        }
+        assert_eq!(probe(&shared, &eps), probe(&own, &eps));
+
+        // Another policy on the same encoder shares the key; another seed does not.
+        let mut bc = cfg.clone();
+        bc.spec.variant = Variant::Bc;
+        assert_eq!(PretrainKey::new(&bc, "synthetic", &eps), key);
+        let mut other = cfg.clone();
+        other.seed += 1;
+        let err = Trainer::new(other.clone(), &eps)
+            .load_pretrained(dir.path(), &PretrainKey::new(&other, "synthetic", &eps))
+            .unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains(PRETRAINED_KEY_FILE) && msg.contains("`seed` is 7 there but 8 here"),
+            "{msg}"
+        );
+        let none = tempfile::tempdir().unwrap();
+        let msg = Trainer::new(cfg, &eps)
+            .load_pretrained(none.path(), &key)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("was the run pre-trained?"), "{msg}");
     }
 
     #[test]

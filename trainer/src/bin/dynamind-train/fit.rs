@@ -12,7 +12,9 @@ use dynamind_trainer::files::{
 use dynamind_trainer::infer::Stepper;
 use dynamind_trainer::losses::SeqReduce;
 use dynamind_trainer::model::default_spec;
-use dynamind_trainer::train::{CHECKPOINT_DIR, CSV_HEADER, LogRow, TrainConfig, Trainer};
+use dynamind_trainer::train::{
+    CHECKPOINT_DIR, CSV_HEADER, LogRow, PretrainKey, TrainConfig, Trainer,
+};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -173,6 +175,12 @@ pub struct FitArgs {
     /// Continue from OUT/checkpoint (same configuration; only --steps may change).
     #[arg(long)]
     resume: bool,
+    /// Instead of pre-training the encoder, start from the pre-training of run DIR (its
+    /// `pretrained.bpk`): it must have used the same data, seed, encoder and pre-training
+    /// settings (`pretrained.json`); the policy may differ. The run then trains exactly as if it
+    /// had pre-trained itself.
+    #[arg(long, value_name = "DIR")]
+    pretrained_from: Option<PathBuf>,
 }
 
 fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
@@ -305,6 +313,16 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
 /// Run `fit`.
 pub fn fit(a: FitArgs) -> anyhow::Result<()> {
     let cfg = build_config(&a)?;
+    if a.pretrained_from.is_some() && (a.resume || cfg.encoder_pretrain_steps == 0) {
+        bail!(
+            "--pretrained-from: {}",
+            if a.resume {
+                "a resumed run is past its pre-training"
+            } else {
+                "this run has no encoder pre-training (--encoder-pretrain-steps)"
+            }
+        );
+    }
     let mut episodes = load_dataset(&a.data, &cfg.spec)?;
     if let Some(n) = a.max_episodes {
         episodes.truncate(n.max(1));
@@ -352,7 +370,18 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         writeln!(csv, "{}", r.csv())?;
     }
     if trainer.step == 0 && cfg.encoder_pretrain_steps > 0 {
-        pretrain(&mut trainer, &episodes, &a.out.join(PRETRAIN_CSV_FILE))?;
+        let key = PretrainKey::new(&cfg, &a.data.display().to_string(), &episodes);
+        match &a.pretrained_from {
+            Some(from) => {
+                trainer.load_pretrained(from, &key)?;
+                let log = from.join(PRETRAIN_CSV_FILE);
+                std::fs::copy(&log, a.out.join(PRETRAIN_CSV_FILE))
+                    .with_context(|| format!("copying {}", log.display()))?;
+                eprintln!("encoder pre-training: taken from {}", from.display());
+            }
+            None => pretrain(&mut trainer, &episodes, &a.out.join(PRETRAIN_CSV_FILE))?,
+        }
+        trainer.save_pretrained(&a.out, &key)?;
     }
     let t0 = std::time::Instant::now();
     let start = trainer.step;
