@@ -27,7 +27,10 @@ fn bench(c: &mut Criterion) {
     g.bench_function("inference_tick_batch1", |b| {
         b.iter(|| {
             t = (t + 1) % 40;
-            st.step(&eps[0].frames[t * px..(t + 1) * px])
+            st.step(
+                &eps[0].frames[t * px..(t + 1) * px],
+                &eps[0].joints[t * 3..(t + 1) * 3],
+            )
         })
     });
     g.finish();
