@@ -158,6 +158,15 @@ fn default_pretrain_frames() -> usize {
 }
 
 impl TrainConfig {
+    /// The AdamW optimiser every phase of training uses (policy steps, encoder pre-training):
+    /// this configuration's weight decay and gradient-norm clip, a fresh state.
+    pub fn optimizer(&self) -> ModuleOptimizer {
+        AdamWConfig::new()
+            .with_weight_decay(self.weight_decay)
+            .with_grad_clipping(Some(GradientClippingConfig::Norm(self.grad_clip)))
+            .init()
+    }
+
     /// The defaults for `spec` and a step budget.
     pub fn new(spec: ModelSpec, steps: usize, seed: u64) -> Self {
         let segment = usize::from(spec.window) * usize::from(spec.max_windows).min(8);
@@ -737,10 +746,7 @@ impl Trainer {
                 .has_aux()
                 .then(|| AuxHeads::new(&cfg.spec, &cfg.loss_weights, &device)),
         };
-        let optim = AdamWConfig::new()
-            .with_weight_decay(cfg.weight_decay)
-            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
-            .init();
+        let optim = cfg.optimizer();
         let d = usize::from(cfg.spec.embed_dim);
         let qs = episodes
             .iter()
@@ -780,10 +786,7 @@ impl Trainer {
         let n = cfg.encoder_pretrain_frames;
         let d = usize::from(cfg.spec.embed_dim);
         let valid = vec![true; n];
-        let mut optim = AdamWConfig::new()
-            .with_weight_decay(cfg.weight_decay)
-            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
-            .init();
+        let mut optim = cfg.optimizer();
         let mut rng = Rng::new(cfg.seed.wrapping_add(2));
         for step in 0..cfg.encoder_pretrain_steps {
             let mut f = sample_frames(episodes, &self.qs, &cfg.spec, n, &mut rng);
@@ -868,10 +871,7 @@ impl Trainer {
             Tensor::zeros([1, d], &self.device),
         );
         let grads = GradientsParams::from_grads(emb.sum().backward(), &net);
-        let mut optim = AdamWConfig::new()
-            .with_weight_decay(cfg.weight_decay)
-            .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
-            .init();
+        let mut optim = cfg.optimizer();
         let mut net = optim.step(0.0, net, grads);
         let file = dir.join(PRETRAINED_FILE).with_extension("bpk");
         let loaded = Pretrained {
