@@ -1017,7 +1017,7 @@ struct Pretrained {
 pub struct PretrainKey {
     /// The data set as given to `fit --data`.
     pub data: String,
-    /// Episodes and frames used from it.
+    /// Episodes used from it.
     pub episodes: usize,
     /// Frames in those episodes.
     pub frames: usize,
@@ -1025,9 +1025,9 @@ pub struct PretrainKey {
     pub seed: u64,
     /// `embed_dim`, image size, joints, conv stack, encoder head, FiLM, instruction encoder.
     pub encoder: serde_json::Value,
-    /// `encoder_pretrain_steps`, `encoder_pretrain_frames`.
+    /// `encoder_pretrain_steps`.
     pub steps: usize,
-    /// Frames per pre-training step.
+    /// `encoder_pretrain_frames` (frames per pre-training step).
     pub batch_frames: usize,
     /// Learning rate, weight decay, gradient clip.
     pub optimiser: [f64; 3],

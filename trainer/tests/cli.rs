@@ -222,6 +222,21 @@ fn bad_input_is_refused_with_a_reason() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("bad.json"));
 
+    // Sharing a pre-training needs one: refused before anything is read or written.
+    let out = bin()
+        .args(["fit", "--data", "x", "--out"])
+        .arg(tmp.path().join("r"))
+        .args(["--pretrained-from", "elsewhere"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--pretrained-from") && err.contains("no encoder pre-training"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("r").exists());
+
     let out = bin()
         .args(["eval", "--run"])
         .arg(tmp.path())

@@ -339,6 +339,7 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         cfg.spec.max_windows,
         cfg.spec.context
     );
+    let pretrain_key = PretrainKey::new(&cfg, &a.data.display().to_string(), &episodes);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let ckpt = a.out.join(CHECKPOINT_DIR);
     let csv_path = a.out.join(CSV_FILE);
@@ -356,7 +357,12 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
                 a.out.display()
             );
         }
-        (Trainer::new(cfg.clone(), &episodes), Vec::new())
+        let mut tr = Trainer::new(cfg.clone(), &episodes);
+        if let Some(from) = &a.pretrained_from {
+            // Before any file of the new run is written: a refused key leaves no run files behind.
+            tr.load_pretrained(from, &pretrain_key)?;
+        }
+        (tr, Vec::new())
     };
     write_json(&a.out.join(CONFIG_FILE), &cfg)?;
     write_json(&a.out.join(SPEC_FILE), &cfg.spec)?;
@@ -370,10 +376,8 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         writeln!(csv, "{}", r.csv())?;
     }
     if trainer.step == 0 && cfg.encoder_pretrain_steps > 0 {
-        let key = PretrainKey::new(&cfg, &a.data.display().to_string(), &episodes);
         match &a.pretrained_from {
             Some(from) => {
-                trainer.load_pretrained(from, &key)?;
                 let log = from.join(PRETRAIN_CSV_FILE);
                 std::fs::copy(&log, a.out.join(PRETRAIN_CSV_FILE))
                     .with_context(|| format!("copying {}", log.display()))?;
@@ -381,7 +385,7 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
             }
             None => pretrain(&mut trainer, &episodes, &a.out.join(PRETRAIN_CSV_FILE))?,
         }
-        trainer.save_pretrained(&a.out, &key)?;
+        trainer.save_pretrained(&a.out, &pretrain_key)?;
     }
     let t0 = std::time::Instant::now();
     let start = trainer.step;
