@@ -67,9 +67,9 @@ fn main() -> anyhow::Result<()> {
             if e0.is_empty() {
                 e0 = rec.embedding.clone();
             }
-            let dot: f32 = e0.iter().zip(&rec.embedding).map(|(x, y)| x * y).sum();
-            let nrm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            let cos0 = dot / (nrm(&e0) * nrm(&rec.embedding));
+            let dot = |u: &[f32], v: &[f32]| u.iter().zip(v).map(|(x, y)| x * y).sum::<f32>();
+            let nrm = |v: &[f32]| dot(v, v).sqrt();
+            let cos0 = dot(&e0, &rec.embedding) / (nrm(&e0) * nrm(&rec.embedding));
             let w = env.world();
             let bi = w.target_block(w.subtasks_done()).unwrap_or(0);
             let b = w.blocks()[bi].pos;
@@ -87,9 +87,8 @@ fn main() -> anyhow::Result<()> {
             let j = last.len();
             let ps: Vec<f32> = (0..j).map(|k| rec.command[k] - last[k]).collect();
             let es: Vec<f32> = (0..j).map(|k| expert[k] - last[k]).collect();
-            let nrm2 = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            let (pn, en) = (nrm2(&ps), nrm2(&es));
-            let cos = ps.iter().zip(&es).map(|(a, b)| a * b).sum::<f32>() / (pn * en).max(1e-9);
+            let (pn, en) = (nrm(&ps), nrm(&es));
+            let cos = dot(&ps, &es) / (pn * en).max(1e-9);
             ticks.push((env.steps(), pn, en, cos));
             last.copy_from_slice(&rec.command[..j]);
             if every > 0 && env.steps().is_multiple_of(every) {

@@ -6,7 +6,7 @@
 //! is computed exactly as a `[1, …]` graph call would be (no op mixes rows).
 
 use crate::losses::{host, tensor};
-use crate::model::{DynaMind, pick_per_row};
+use crate::model::{DynaMind, newest_slot_proprio, pick_per_row};
 use crate::rng::Rng;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::{
@@ -264,8 +264,6 @@ impl<'m> Stepper<'m> {
         let mut frames = vec![0.0; n * l * d];
         let mut actions = vec![0.0; n * l * a];
         let mut mask = vec![0.0; n * l];
-        let with_proprio = s.proprio != Proprio::None;
-        let mut proprio = vec![0.0; if with_proprio { n * l * j } else { 0 }];
         let mut newest = Vec::with_capacity(n);
         for (i, row) in self.rows.iter().enumerate() {
             goal.extend_from_slice(&row.goal);
@@ -274,18 +272,17 @@ impl<'m> Stepper<'m> {
                 actions[(i * l + slot) * a..(i * l + slot + 1) * a].copy_from_slice(u);
                 mask[i * l + slot] = 1.0;
             }
-            let nf = row.frames.len();
-            if with_proprio {
-                proprio[(i * l + nf - 1) * j..(i * l + nf) * j]
-                    .copy_from_slice(&joints[i * j..(i + 1) * j]);
-            }
-            newest.push(nf - 1);
+            newest.push(row.frames.len() - 1);
         }
+        let proprio = (s.proprio != Proprio::None).then(|| {
+            let rows = newest.iter().enumerate();
+            newest_slot_proprio(rows.map(|(i, &slot)| (slot, &joints[i * j..])), l, j)
+        });
         let out = self.model.actor.forward(
             tensor(goal.clone(), [n, d], dev),
             tensor(frames.clone(), [n, l, d], dev),
             tensor(actions.clone(), [n, l, a], dev),
-            with_proprio.then(|| tensor(proprio.clone(), [n, l, j], dev)),
+            proprio.clone().map(|p| tensor(p, [n, l, j], dev)),
         );
         let act = host(pick_per_row(out, &newest));
 
@@ -303,8 +300,8 @@ impl<'m> Stepper<'m> {
             rec.frames = frames[i * l * d..(i + 1) * l * d].to_vec();
             rec.actions = actions[i * l * a..(i + 1) * l * a].to_vec();
             rec.mask = mask[i * l..(i + 1) * l].to_vec();
-            if with_proprio {
-                rec.proprio = proprio[i * l * j..(i + 1) * l * j].to_vec();
+            if let Some(p) = &proprio {
+                rec.proprio = p[i * l * j..(i + 1) * l * j].to_vec();
             }
             rec.action = raw.to_vec();
             rec.command = taken;

@@ -518,6 +518,23 @@ pub fn pick_per_row(x: Tensor<3>, pos: &[usize]) -> Tensor<2> {
     x.reshape([b * n, d]).select(0, index_tensor(&idx, &device))
 }
 
+/// The actor's `proprio [M, L, J]` input (`ModelSpec::proprio`, model docs step 4): for each row
+/// `(newest, joints)`, the `J` measured joints in slot `newest` (its newest frame's), zeros in every
+/// other slot. Training and inference both build it here.
+pub fn newest_slot_proprio<'a>(
+    rows: impl IntoIterator<Item = (usize, &'a [f32])>,
+    l: usize,
+    j: usize,
+) -> Vec<f32> {
+    let mut out = Vec::new();
+    for (newest, joints) in rows {
+        let row = out.len();
+        out.resize(row + l * j, 0.0);
+        out[row + newest * j..row + (newest + 1) * j].copy_from_slice(&joints[..j]);
+    }
+    out
+}
+
 /// The default demo spec (`ModelSpec::demo()` of firmware-config, the single definition).
 pub fn default_spec() -> ModelSpec {
     ModelSpec::demo()

@@ -10,7 +10,7 @@ use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, tensor,
 };
-use crate::model::{AuxHeads, DynaMind, TrainNet, index_tensor, pick_per_row};
+use crate::model::{AuxHeads, DynaMind, TrainNet, index_tensor, newest_slot_proprio, pick_per_row};
 use crate::rng::Rng;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
@@ -432,10 +432,6 @@ pub fn batch_losses(
         ticks.extend(el.into_iter().map(|tau| (bi, tau)));
     }
     let m = ticks.len();
-    let j = a - 1;
-    let proprio = s.proprio != Proprio::None;
-    // `[M, L, J]`: the measured joints at the newest frame, in its slot only (model docs step 4).
-    let mut proprio_in = vec![0.0; if proprio { m * l * j } else { 0 }];
     let mut frame_idx = Vec::with_capacity(m * l);
     let mut act_in = vec![0.0; m * l * a];
     let mut target = Vec::with_capacity(m * a);
@@ -462,11 +458,6 @@ pub fn batch_losses(
         }
         target.extend_from_slice(&batch.targets[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
         newest.push(nf - 1);
-        if proprio {
-            let src = (bi * t + tau) * j;
-            proprio_in[(r * l + nf - 1) * j..(r * l + nf) * j]
-                .copy_from_slice(&batch.joints[src..src + j]);
-        }
         // Hybrid assignment: rows 0..B(W+1) are predictions, then B·W ground-truth windows.
         let nh = (tau + 1) / c;
         let gt_ok = nh < nw && win_valid[bi * nw + nh] > 0.0;
@@ -504,7 +495,14 @@ pub fn batch_losses(
         let frames = e
             .select(0, index_tensor(&frame_idx, device))
             .reshape([m, l, d]);
-        let proprio_in = proprio.then(|| tensor(proprio_in, [m, l, j], device));
+        let j = a - 1;
+        let proprio_in = (s.proprio != Proprio::None).then(|| {
+            let rows = ticks.iter().zip(&newest).map(|(&(bi, tau), &slot)| {
+                let i = (bi * t + tau) * j;
+                (slot, &batch.joints[i..i + j])
+            });
+            tensor(newest_slot_proprio(rows, l, j), [m, l, j], device)
+        });
         let hidden = model.actor.hidden(
             goal,
             frames,
