@@ -134,6 +134,13 @@ pub fn write_golden(
             vec![t, 3, h, w],
             ep.ticks.iter().flat_map(|r| r.image.clone()).collect(),
         );
+        if spec.encoder_film {
+            // The FiLM frame graph's second input: the episode's q on every tick.
+            let q = crate::data::embed_instruction(&ep.instruction, d);
+            let mut v = Vec::with_capacity(t * d * 4);
+            (0..t).for_each(|_| f32s(&mut v, &q));
+            push("frame.instruction", Dtype::F32, vec![t, d], v);
+        }
         push(
             "frame.embedding",
             Dtype::F32,

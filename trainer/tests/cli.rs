@@ -111,6 +111,28 @@ fn fit_writes_the_contract_files_and_eval_reports() {
         vec![shape("ep1.reason.instruction")[0], 16]
     );
 
+    // `golden` rewrites the same file from the saved weights.
+    std::fs::remove_file(run.join("golden.safetensors")).unwrap();
+    run_ok(
+        bin()
+            .args(["golden", "--run"])
+            .arg(&run)
+            .arg("--data")
+            .arg(&data),
+    );
+    let again = std::fs::read(run.join("golden.safetensors")).unwrap();
+    let (_, meta2) = safetensors::SafeTensors::read_metadata(&again).unwrap();
+    assert_eq!(meta2.metadata().clone().unwrap(), meta);
+    let st2 = safetensors::SafeTensors::deserialize(&again).unwrap();
+    assert_eq!(st2.len(), st.len());
+    for (name, view) in st.tensors() {
+        let v2 = st2.tensor(&name).unwrap();
+        assert!(
+            v2.data() == view.data() && v2.shape() == view.shape(),
+            "{name} differs"
+        );
+    }
+
     // Extending the run continues from the checkpoint.
     run_ok(&mut fit("6", true));
     let csv = std::fs::read_to_string(run.join("losses.csv")).unwrap();

@@ -90,8 +90,8 @@ pub struct FitArgs {
     /// What the image encoder's linear layer reads: the flattened conv output or keypoints.
     #[arg(long, value_enum)]
     encoder_head: Option<HeadArg>,
-    /// Condition the image encoder on the instruction (FiLM after every conv layer). Such a
-    /// model trains and evaluates here; the exporter does not export it yet.
+    /// Condition the image encoder on the instruction (FiLM after every conv layer; the frame
+    /// graph of its bundle then takes the instruction embedding too).
     #[arg(long)]
     encoder_film: bool,
     /// What the action transformer knows of the measured joints: `input` adds them to the newest
@@ -509,6 +509,37 @@ fn progress(r: &LogRow, steps: usize, start: usize, t0: std::time::Instant) {
         r.frames_per_s,
         eta
     );
+}
+
+/// Flags of `golden`.
+#[derive(clap::Args, Debug)]
+pub struct GoldenArgs {
+    /// Run directory written by `fit` (model.safetensors, config.json).
+    #[arg(long)]
+    run: PathBuf,
+    /// The data set the run was trained on (its episodes are the golden's camera frames).
+    #[arg(long)]
+    data: PathBuf,
+    /// As `fit --max-episodes`.
+    #[arg(long)]
+    max_episodes: Option<usize>,
+}
+
+/// Run `golden`: rewrite a run's `golden.safetensors` from its saved weights, as `fit` writes it
+/// at the end (for runs trained before the golden file carried what their graphs now need).
+pub fn golden(a: GoldenArgs) -> anyhow::Result<()> {
+    let path = a.run.join(CONFIG_FILE);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: TrainConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a training configuration", path.display()))?;
+    let mut episodes = load_dataset(&a.data, &cfg.spec)?;
+    if let Some(n) = a.max_episodes {
+        episodes.truncate(n.max(1));
+    }
+    write_golden_file(&a.run, &cfg, &episodes)?;
+    eprintln!("wrote {}", a.run.join(GOLDEN_FILE).display());
+    Ok(())
 }
 
 /// The golden file: step-by-step inference with the weights as saved, on the camera frames of two

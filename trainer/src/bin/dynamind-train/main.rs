@@ -1,5 +1,6 @@
 //! `dynamind-train`: train a DynaMind policy on sim demonstrations (`fit`) and evaluate it closed
-//! loop in the sim (`eval`), and record DAgger data with it (`dagger`).
+//! loop in the sim (`eval`), record DAgger data with it (`dagger`), and rewrite a run's golden
+//! file (`golden`).
 
 mod eval_cmd;
 mod fit;
@@ -26,6 +27,9 @@ enum Cmd {
     /// Record a data set in which the trained policy starts some episodes and the scripted
     /// expert takes over (DAgger: the expert labels the states the policy drives the arm into).
     Dagger(eval_cmd::DaggerArgs),
+    /// Rewrite a run's golden file (step-by-step inference on two demonstrations, CONTRACTS §3)
+    /// from its saved weights.
+    Golden(fit::GoldenArgs),
 }
 
 fn run() -> anyhow::Result<ExitCode> {
@@ -33,6 +37,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Cmd::Fit(a) => fit::fit(a)?,
         Cmd::Eval(a) => eval_cmd::eval(a)?,
         Cmd::Dagger(a) => eval_cmd::dagger(a)?,
+        Cmd::Golden(a) => fit::golden(a)?,
     }
     Ok(ExitCode::SUCCESS)
 }
