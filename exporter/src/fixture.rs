@@ -187,8 +187,11 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
             let img: Vec<u8> = (0..3 * h * wd)
                 .map(|i| (base[i / (h * wd)] + 25.0 * rng.uniform()).clamp(0.0, 255.0) as u8)
                 .collect();
-            let (emb, score) = r.frame(&img);
+            let (emb, score) = r.frame(&img, &q);
             images.extend_from_slice(&img);
+            if spec.encoder_film {
+                push("frame.instruction", &q);
+            }
             push("frame.embedding", &emb);
             push("frame.score", &[score]);
             if frames.len() == l {

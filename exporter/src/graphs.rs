@@ -22,12 +22,15 @@ pub struct Built {
     pub quantisation: Vec<QuantParam>,
 }
 
-/// Per-conv-layer activation maxima (after ReLU; the largest magnitude for a spatial-softmax
-/// head's last layer, which has none) measured on calibration frames.
+/// Per-conv-layer activation maxima measured on calibration frames (the ranges of
+/// `reference::ConvRanges`, each the largest over all frames).
 #[derive(Debug, Clone, Default)]
 pub struct Calibration {
-    /// One value per conv layer.
+    /// One value per conv layer: the conv's output after its ReLU, or its largest magnitude where
+    /// no ReLU follows it directly (FiLM, or a spatial-softmax head's last layer).
     pub conv_max: Vec<f32>,
+    /// With FiLM, one value per conv layer after FiLM and the ReLU; empty without FiLM.
+    pub film_max: Vec<f32>,
 }
 
 /// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
@@ -176,6 +179,40 @@ impl<'a> G<'a> {
             .op("Concat", &[&xy, &peaks], vec![("axis", Attr::Int(1))])
     }
 
+    /// FiLM of conv layer `i` on its f32 output `x [1, c, h, w]`: `x·(1 + γ) + β` per channel,
+    /// `[γ, β] = q·W + b` (CONTRACTS §2 `encoder.films.{i}`). `W` is stored as its γ and β
+    /// halves, and the 1 is folded into γ's bias, so the graph needs no slicing.
+    fn film(&mut self, x: &str, q: &str, i: usize, c: usize) -> String {
+        let d = self.d();
+        let name = format!("encoder.films.{i}");
+        let (wt, bs) = (
+            &self.w.get(&format!("{name}.weight")).data,
+            &self.w.get(&format!("{name}.bias")).data,
+        );
+        let half = |from: usize| -> Vec<f32> {
+            wt.chunks_exact(2 * c)
+                .flat_map(|row| row[from..from + c].iter().copied())
+                .collect()
+        };
+        let (w_gamma, w_beta) = (half(0), half(c));
+        let b_gamma: Vec<f32> = bs[..c].iter().map(|b| b + 1.0).collect();
+        let b_beta = bs[c..].to_vec();
+        let c_i = c as i64;
+        let mut affine = |part: &str, wv: &[f32], bv: &[f32]| {
+            let wn = self
+                .b
+                .weight_f32(&format!("{name}.{part}.weight"), &[d, c], wv);
+            let bn = self.b.weight_f32(&format!("{name}.{part}.bias"), &[c], bv);
+            let y = self.b.op("MatMul", &[q, &wn], vec![]);
+            let y = self.b.op("Add", &[&y, &bn], vec![]);
+            self.b.reshape(&y, &[1, c_i, 1, 1])
+        };
+        let gamma = affine("gamma", &w_gamma, &b_gamma);
+        let beta = affine("beta", &w_beta, &b_beta);
+        let y = self.b.op("Mul", &[x, &gamma], vec![]);
+        self.b.op("Add", &[&y, &beta], vec![])
+    }
+
     fn layer_norm(&mut self, x: &str, name: &str) -> String {
         let d = self.d();
         let g = self.b.weight_f32(
@@ -318,6 +355,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let mut g = G::new(w, spec, forms);
     let (inputs, outputs) = spec.expected_io(GraphRole::Frame);
     let image = g.b.input(&inputs[0]);
+    let instruction = spec.encoder_film.then(|| g.b.input(&inputs[1]));
     let mut c_in = 3usize;
     let kernel = || Attr::Ints(vec![CONV_KERNEL as i64; 2]);
     let flat = spec.conv_flat_dim() as i64;
@@ -348,7 +386,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     &[co],
                     &w.get(&format!("encoder.convs.{i}.bias")).data,
                 );
-                let y = g.b.op(
+                let mut y = g.b.op(
                     "Conv",
                     &[&x, &wn, &bn],
                     vec![
@@ -357,6 +395,9 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                         ("strides", Attr::Ints(vec![i64::from(st); 2])),
                     ],
                 );
+                if let Some(q) = &instruction {
+                    y = g.film(&y, q, i, co);
+                }
                 x = if keypoints && i == last {
                     y
                 } else {
@@ -375,6 +416,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             // which is the contract's v/127.5 − 1 shifted by half a step; the bias absorbs the shift
             // (exact away from the zero padding).
             let mut x = image.clone();
+            let mut kp_logits: Option<String> = None;
             let mut x_scale = 1.0f32 / 127.5;
             let mut x_zp: u8 = 128;
             let shift = 0.5f32 / 127.5;
@@ -390,9 +432,10 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 let per = c_in * CONV_KERNEL * CONV_KERNEL;
                 let (wq, w_scales) = quant::per_row_u8(wt, co, per);
                 let y_max = cal.conv_max.get(i).copied().unwrap_or(1.0).max(1e-6);
-                // Output zero point 0 on u8: the saturation at 0 is the ReLU. A keypoint head's
-                // last layer has no ReLU: symmetric around 128 instead.
-                let signed = keypoints && i == last;
+                // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
+                // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
+                // symmetric around 128 instead.
+                let signed = instruction.is_some() || (keypoints && i == last);
                 let (y_scale, y_zp) = if signed {
                     (y_max / 127.0, 128u8)
                 } else {
@@ -442,11 +485,42 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 x_scale = y_scale;
                 x_zp = y_zp;
                 c_in = co;
+                if let Some(q) = &instruction {
+                    // FiLM in f32 between the int8 convs (its γ, β depend on the input q), then
+                    // the ReLU and back to u8 with zero point 0 for the next QLinearConv.
+                    let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                    let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
+                    let xf = g.b.op("DequantizeLinear", &[&x, &xs, &xz], vec![]);
+                    let xf = g.film(&xf, q, i, co);
+                    if keypoints && i == last {
+                        kp_logits = Some(xf);
+                    } else {
+                        let xf = g.b.op("Relu", &[&xf], vec![]);
+                        let f_max = cal.film_max.get(i).copied().unwrap_or(1.0).max(1e-6);
+                        let f_scale = f_max / 255.0;
+                        g.q.push(QuantParam {
+                            tensor: format!("encoder.films.{i}.output"),
+                            scale: vec![f_scale],
+                            zero_point: vec![0],
+                            axis: None,
+                        });
+                        let fs = g.b.const_f32("film_scale", &[], &[f_scale]);
+                        let fz = g.b.const_u8("film_zp", &[], &[0]);
+                        x = g.b.op("QuantizeLinear", &[&xf, &fs, &fz], vec![]);
+                        x_scale = f_scale;
+                        x_zp = 0;
+                    }
+                }
             }
             if keypoints {
-                let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
-                let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
-                let logits = g.b.op("DequantizeLinear", &[&x, &xs, &xz], vec![]);
+                let logits = match kp_logits {
+                    Some(l) => l,
+                    None => {
+                        let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                        let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
+                        g.b.op("DequantizeLinear", &[&x, &xs, &xz], vec![])
+                    }
+                };
                 x_flat = g.keypoints(&logits);
             } else {
                 let xr = g.b.reshape(&x, &[1, flat]);

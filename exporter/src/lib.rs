@@ -27,6 +27,7 @@
 //! | layer | int8 form | why |
 //! |---|---|---|
 //! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
+//! | FiLM (`spec.encoder_film`) | each `QLinearConv` outputs u8 around 128 (signed, calibrated range), then `DequantizeLinear` → `x·(1+γ)+β` in f32 → ReLU → `QuantizeLinear` (u8, zero point 0, calibrated after FiLM with each frame's instruction) into the next conv; γ, β = `q·W + b` in f32 | γ and β depend on the graph input `q`, so they cannot fold into the conv's static scales; the f32 pass is elementwise over one feature map |
 //! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
 //! | attention q/k/v/o + cross v/o, feed-forward, reasoner instr_proj + head | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels, no calibration needed for transformer activations; these are most of the transformer weights, so the ≥ 3× size target needs them |
 //! | actor goal/frame projections | f32 | alone they gave 6.7e-2 of the trained demo's action error (their per-tensor activation scale is set by outlier features); in f32 the act error drops 6.5e-2 → 1.6e-2 and the bundle stays 3.1× smaller |
@@ -113,6 +114,7 @@ use dynamind_firmware_config::model::{
 };
 use graphs::Calibration;
 use quant::Forms;
+use safetensors::SafeTensors;
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
@@ -244,18 +246,32 @@ fn progress(opts: &ExportOptions, msg: &str) {
     }
 }
 
-/// Frames (u8 `[3, H, W]`) to calibrate on.
+/// One frame to calibrate on: the u8 image `[3, H, W]` and its episode's instruction embedding
+/// (what a FiLM encoder reads).
+struct CalibrationFrame {
+    image: Vec<u8>,
+    instruction: Vec<f32>,
+}
+
+/// Frames to calibrate on.
 fn calibration_frames(
     source: &CalibrationSource,
     spec: &ModelSpec,
     golden: &golden::Golden,
-) -> Result<Vec<Vec<u8>>, ExportError> {
+) -> Result<Vec<CalibrationFrame>, ExportError> {
+    let d = usize::from(spec.embed_dim);
     match source {
         CalibrationSource::GoldenFrames => Ok(golden.cases[&GraphRole::Frame]
             .iter()
-            .filter_map(|c| match &c.inputs[0] {
-                golden::Value::U8(v) => Some(v.clone()),
-                golden::Value::F32(_) => None,
+            .filter_map(|c| match (&c.inputs[0], c.inputs.get(1)) {
+                (golden::Value::U8(image), q) => Some(CalibrationFrame {
+                    image: image.clone(),
+                    instruction: match q {
+                        Some(golden::Value::F32(q)) => q.clone(),
+                        _ => vec![0.0; d],
+                    },
+                }),
+                (golden::Value::F32(_), _) => None,
             })
             .collect()),
         CalibrationSource::Dataset(dir) => {
@@ -292,6 +308,25 @@ fn calibration_frames(
                 let path = dir.join(f);
                 let bytes = std::fs::read(&path).map_err(|e| ExportError::io(&path, e))?;
                 let st = weights::parse(&path, &bytes)?;
+                let mut instruction = vec![0f32; d];
+                if spec.encoder_film {
+                    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| {
+                        ExportError::Safetensors {
+                            file: path.clone(),
+                            message: e.to_string(),
+                        }
+                    })?;
+                    let text = header
+                        .metadata()
+                        .as_ref()
+                        .and_then(|m| m.get("instruction"))
+                        .ok_or_else(|| {
+                            err(format!(
+                                "{f}: no `instruction` in its metadata (a FiLM encoder is calibrated with each frame's instruction)"
+                            ))
+                        })?;
+                    dynamind_firmware_config::instruction::encode(text, &mut instruction);
+                }
                 let v = st
                     .tensor("frames")
                     .map_err(|_| err(format!("{f}: no `frames` tensor")))?;
@@ -308,7 +343,10 @@ fn calibration_frames(
                 let t = shape[0];
                 let step = (t / per_file).max(1);
                 for i in (0..t).step_by(step).take(per_file) {
-                    frames.push(v.data()[i * 3 * h * w..(i + 1) * 3 * h * w].to_vec());
+                    frames.push(CalibrationFrame {
+                        image: v.data()[i * 3 * h * w..(i + 1) * 3 * h * w].to_vec(),
+                        instruction: instruction.clone(),
+                    });
                 }
             }
             if frames.is_empty() {
@@ -319,16 +357,23 @@ fn calibration_frames(
     }
 }
 
-fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[Vec<u8>]) -> Calibration {
+fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[CalibrationFrame]) -> Calibration {
     let r = reference::Reference::new(spec, w);
-    let mut conv_max = vec![0f32; spec.conv_channels.len()];
+    let layers = spec.conv_channels.len();
+    let mut cal = Calibration {
+        conv_max: vec![0f32; layers],
+        film_max: vec![0f32; if spec.encoder_film { layers } else { 0 }],
+    };
     for f in frames {
-        let (_, _, m) = r.frame_trace(f);
-        for (a, b) in conv_max.iter_mut().zip(m) {
+        let (_, _, m) = r.frame_trace(&f.image, &f.instruction);
+        for (a, b) in cal.conv_max.iter_mut().zip(m.conv) {
+            *a = a.max(b);
+        }
+        for (a, b) in cal.film_max.iter_mut().zip(m.film) {
             *a = a.max(b);
         }
     }
-    Calibration { conv_max }
+    cal
 }
 
 /// Export `run_dir` to the bundle directory `out_dir` (see the crate docs).
@@ -367,9 +412,14 @@ pub fn export(run_dir: &Path, out_dir: &Path, opts: &ExportOptions) -> Result<Re
         progress(
             opts,
             &format!(
-                "calibration: {} frames, conv activation maxima {:?}",
+                "calibration: {} frames, conv activation maxima {:?}{}",
                 frames.len(),
-                cal.conv_max
+                cal.conv_max,
+                if spec.encoder_film {
+                    format!(", after FiLM {:?}", cal.film_max)
+                } else {
+                    String::new()
+                }
             ),
         );
         cal

@@ -10,6 +10,17 @@ use dynamind_firmware_config::model::{
 /// LayerNorm epsilon (CONTRACTS.md §2).
 pub const LN_EPS: f32 = 1e-5;
 
+/// Activation ranges of one frame's conv stack, one value per layer (for int8 calibration).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ConvRanges {
+    /// Each conv's own output: its largest value after the ReLU; without a ReLU after it (FiLM
+    /// comes first, or a spatial-softmax head's last layer) its largest magnitude.
+    pub conv: Vec<f32>,
+    /// With FiLM: the largest value after FiLM and the ReLU (the largest magnitude for a
+    /// spatial-softmax head's last layer); empty without FiLM.
+    pub film: Vec<f32>,
+}
+
 /// The reference model: a spec plus checked weights.
 pub struct Reference<'a> {
     spec: &'a ModelSpec,
@@ -155,16 +166,16 @@ impl<'a> Reference<'a> {
         add_in_place(x, &f2);
     }
 
-    /// frame: u8 image `[3, H, W]` → (embedding `[D]`, score).
-    pub fn frame(&self, image: &[u8]) -> (Vec<f32>, f32) {
-        let (e, s, _) = self.frame_trace(image);
+    /// frame: u8 image `[3, H, W]` and the instruction embedding `q` `[D]` (read only with
+    /// `spec.encoder_film`) → (embedding `[D]`, score).
+    pub fn frame(&self, image: &[u8], instruction: &[f32]) -> (Vec<f32>, f32) {
+        let (e, s, _) = self.frame_trace(image, instruction);
         (e, s)
     }
 
-    /// [`Reference::frame`] plus the largest activation after each conv layer (for calibration;
-    /// for a spatial-softmax head's last layer, which has no ReLU, the largest magnitude).
-    pub fn frame_trace(&self, image: &[u8]) -> (Vec<f32>, f32, Vec<f32>) {
-        let mut maxima = Vec::new();
+    /// [`Reference::frame`] plus each conv layer's activation ranges, for calibration.
+    pub fn frame_trace(&self, image: &[u8], instruction: &[f32]) -> (Vec<f32>, f32, ConvRanges) {
+        let mut ranges = ConvRanges::default();
         let (mut h, mut w) = (
             usize::from(self.spec.image_height),
             usize::from(self.spec.image_width),
@@ -176,6 +187,7 @@ impl<'a> Reference<'a> {
         let pad = CONV_PADDING as isize;
         let layers = self.spec.conv_channels.len();
         let keypoints = self.spec.encoder_head == EncoderHead::SpatialSoftmax;
+        let abs_max = |y: &[f32]| y.iter().fold(0.0, |m: f32, v| m.max(v.abs()));
         for (i, (&co, &s)) in self
             .spec
             .conv_channels
@@ -215,11 +227,28 @@ impl<'a> Reference<'a> {
                     }
                 }
             }
-            if keypoints && i + 1 == layers {
-                maxima.push(y.iter().fold(0.0, |m: f32, v| m.max(v.abs())));
-            } else {
+            let relu = !(keypoints && i + 1 == layers);
+            if self.spec.encoder_film {
+                // The conv output itself is signed here; FiLM, then the ReLU.
+                ranges.conv.push(abs_max(&y));
+                let gb = self.lin(instruction, 1, &format!("encoder.films.{i}"));
+                for (o, plane) in y.chunks_exact_mut(ho * wo).enumerate() {
+                    let (g, b) = (1.0 + gb[o], gb[co + o]);
+                    plane.iter_mut().for_each(|v| *v = *v * g + b);
+                }
+            }
+            if relu {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
-                maxima.push(y.iter().cloned().fold(0.0, f32::max));
+            }
+            let m = if relu {
+                y.iter().cloned().fold(0.0, f32::max)
+            } else {
+                abs_max(&y)
+            };
+            if self.spec.encoder_film {
+                ranges.film.push(m);
+            } else {
+                ranges.conv.push(m);
             }
             x = y;
             c = co;
@@ -238,7 +267,7 @@ impl<'a> Reference<'a> {
             let logit = self.lin(&hdn, 1, "scorer.fc2")[0];
             1.0 / (1.0 + (-logit).exp())
         };
-        (e, score, maxima)
+        (e, score, ranges)
     }
 
     /// reason: instruction `[D]`, dynamics `[K, D]`, mask `[K]` → next dynamics `[D]`, the

@@ -96,6 +96,13 @@ pub fn expected_tensors(spec: &ModelSpec) -> Vec<(String, Vec<usize>)> {
         out.push((format!("encoder.convs.{i}.bias"), vec![c]));
         c_in = c;
     }
+    if spec.encoder_film {
+        for (i, &c) in spec.conv_channels.iter().enumerate() {
+            let c = usize::from(c);
+            out.push((format!("encoder.films.{i}.weight"), vec![d, 2 * c]));
+            out.push((format!("encoder.films.{i}.bias"), vec![2 * c]));
+        }
+    }
     out.push(("encoder.fc.weight".into(), vec![spec.encoder_fc_in(), d]));
     out.push(("encoder.fc.bias".into(), vec![d]));
     out.push(("scorer.fc1.weight".into(), vec![d, hs]));

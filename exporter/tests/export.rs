@@ -187,6 +187,94 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
 }
 
 #[test]
+fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instruction() {
+    for head in [EncoderHead::Flatten, EncoderHead::SpatialSoftmax] {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = ModelSpec {
+            encoder_film: true,
+            encoder_head: head,
+            ..tiny_spec()
+        };
+        let run = run_dir(tmp.path(), &spec, 12);
+        let b32 = tmp.path().join("b32");
+        export(&run, &b32, &opts(Precision::Fp32)).unwrap();
+        let m = check_bundle_against_golden(&run, &b32, 1e-4);
+        let names: Vec<&str> = m.graphs[0].inputs.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(names, ["image", "instruction"], "{head:?}");
+        // The instruction changes the embedding, so the parity above covers FiLM: the golden's
+        // frame with the other episode's q gives another embedding, and the graph follows it.
+        let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+        let cases = &g.cases[&GraphRole::Frame];
+        let (first, last) = (&cases[0], &cases[cases.len() - 1]);
+        assert_ne!(
+            first.inputs[1], last.inputs[1],
+            "two episodes, two instructions"
+        );
+        let mut swapped = first.clone();
+        swapped.inputs[1] = last.inputs[1].clone();
+        let plan = check::load(
+            GraphRole::Frame,
+            &std::fs::read(b32.join("frame.onnx")).unwrap(),
+        )
+        .unwrap();
+        let got = check::run(&plan, &spec, GraphRole::Frame, &swapped).unwrap();
+        let moved = got[0]
+            .iter()
+            .zip(&first.outputs[0])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            moved > 1e-3,
+            "{head:?}: q moved the embedding by only {moved}"
+        );
+        let w = dynamind_exporter::weights::load_weights(&run, &spec).unwrap();
+        let Value::U8(img) = &swapped.inputs[0] else {
+            panic!("u8 image")
+        };
+        let Value::F32(q) = &swapped.inputs[1] else {
+            panic!("f32 q")
+        };
+        let (want, _) = dynamind_exporter::reference::Reference::new(&spec, &w).frame(img, q);
+        let err = got[0]
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(
+            err <= 1e-4,
+            "{head:?}: graph vs reference with the swapped q: {err}"
+        );
+        let b8 = tmp.path().join("b8");
+        export(&run, &b8, &opts(Precision::Int8)).unwrap();
+        let m = check_bundle_against_golden(&run, &b8, 0.25);
+        let quant = &m.graphs[0].quantisation;
+        let zp = |name: &str| {
+            quant
+                .iter()
+                .find(|q| q.tensor == name)
+                .map(|q| q.zero_point[0])
+        };
+        assert_eq!(
+            zp("encoder.convs.0.output"),
+            Some(128),
+            "signed before FiLM"
+        );
+        assert_eq!(
+            zp("encoder.films.0.output"),
+            Some(0),
+            "u8 after FiLM and ReLU"
+        );
+        let last = spec.conv_channels.len() - 1;
+        let after_last = zp(&format!("encoder.films.{last}.output"));
+        match head {
+            EncoderHead::Flatten => assert_eq!(after_last, Some(0)),
+            // Keypoints read the last layer's FiLM output in f32.
+            EncoderHead::SpatialSoftmax => assert_eq!(after_last, None),
+        }
+    }
+}
+
+#[test]
 fn int8_demo_sized_bundle_is_3x_smaller() {
     let tmp = tempfile::tempdir().unwrap();
     let spec = dynamind_exporter::fixture::demo_spec();
@@ -411,29 +499,15 @@ fn specs_the_runtime_cannot_run_are_refused_by_name() {
     }));
     assert!(matches!(e, ExportError::Spec { .. }), "{e}");
     assert!(e.to_string().contains("weighting"), "{e}");
-    for (field, spec) in [
-        (
-            "encoder_film",
-            ModelSpec {
-                encoder_film: true,
-                ..tiny_spec()
-            },
-        ),
-        (
-            "proprio",
-            ModelSpec {
-                proprio: dynamind_firmware_config::model::Proprio::Input,
-                ..tiny_spec()
-            },
-        ),
-    ] {
-        let e = bad(write(spec));
-        assert!(matches!(e, ExportError::Spec { .. }), "{e}");
-        assert!(
-            e.to_string().contains(SPEC_FILE) && e.to_string().contains(field),
-            "{field}: {e}"
-        );
-    }
+    let e = bad(write(ModelSpec {
+        proprio: dynamind_firmware_config::model::Proprio::Input,
+        ..tiny_spec()
+    }));
+    assert!(matches!(e, ExportError::Spec { .. }), "{e}");
+    assert!(
+        e.to_string().contains(SPEC_FILE) && e.to_string().contains("proprio"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -557,6 +631,11 @@ fn fixture_golden_frames_are_u8_images_of_the_spec_size() {
 
 /// A minimal data set (CONTRACTS.md §1) holding only what calibration reads.
 fn write_dataset(dir: &Path, h: usize, w: usize, t: usize) {
+    write_dataset_with(dir, h, w, t, None)
+}
+
+/// [`write_dataset`] with the episode's `instruction` metadata.
+fn write_dataset_with(dir: &Path, h: usize, w: usize, t: usize, instruction: Option<&str>) {
     std::fs::create_dir_all(dir).unwrap();
     let index = serde_json::json!({
         "format": 1, "image_height": h, "image_width": w, "joints": 3, "action_dim": 4,
@@ -572,9 +651,45 @@ fn write_dataset(dir: &Path, h: usize, w: usize, t: usize) {
             vec![t, 3, h, w],
             frames,
         )],
-        None,
+        instruction.map(|i| [("instruction".to_string(), i.to_string())].into()),
     )
     .unwrap();
+}
+
+#[test]
+fn a_film_model_calibrates_with_each_episodes_instruction() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        encoder_film: true,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 8);
+    let o = |dir: &Path| ExportOptions {
+        calibration: Some(CalibrationSource::Dataset(dir.to_path_buf())),
+        ..opts(Precision::Int8)
+    };
+    let plain = tmp.path().join("plain");
+    write_dataset(&plain, 32, 32, 5);
+    let e = export(&run, &tmp.path().join("b8x"), &o(&plain)).unwrap_err();
+    assert!(matches!(e, ExportError::Calibration { .. }), "{e}");
+    assert!(
+        e.to_string().contains("ep_00000.safetensors") && e.to_string().contains("`instruction`"),
+        "{e}"
+    );
+    let scale = |instruction: &str| {
+        let data = tmp.path().join(instruction.replace(' ', "_"));
+        write_dataset_with(&data, 32, 32, 5, Some(instruction));
+        let r = export(&run, &tmp.path().join("b8"), &o(&data)).unwrap();
+        r.manifest.graphs[0]
+            .quantisation
+            .iter()
+            .find(|q| q.tensor == "encoder.films.0.output")
+            .unwrap()
+            .scale[0]
+    };
+    // Same frames, another instruction: FiLM moves the activations, so the calibrated scale.
+    let (a, b) = (scale("touch the red block"), scale("push the blue block"));
+    assert!(a > 0.0 && b > 0.0 && a != b, "{a} vs {b}");
 }
 
 #[test]

@@ -50,7 +50,8 @@ fn reference_matches_golden(run: &Path, take: usize) {
         let Value::U8(img) = &case.inputs[0] else {
             panic!("image must be u8")
         };
-        let (e, s) = r.frame(img);
+        let q = case.inputs.get(1).map_or(&[][..], f32s);
+        let (e, s) = r.frame(img, q);
         assert!(
             max_err(&e, &case.outputs[0]) <= 1e-4,
             "embedding {}",
@@ -165,6 +166,38 @@ fn tiny_spatial_softmax_model_exports_fp32_and_int8_through_their_gates() {
         &data("tiny-trained-keypoints"),
         CalibrationSource::Dataset(data("tiny-data")),
         1.9,
+    );
+}
+
+#[test]
+fn reference_reproduces_the_trainers_film_golden() {
+    let run = data("tiny-trained-film");
+    reference_matches_golden(&run, usize::MAX);
+    // The parity means something only if the trained FiLM moves the embedding: another
+    // instruction on the same frame must give another embedding than the golden's.
+    let spec = load_spec(&run).unwrap();
+    assert!(spec.encoder_film);
+    let w = load_weights(&run, &spec).unwrap();
+    let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+    let case = &g.cases[&GraphRole::Frame][0];
+    let Value::U8(img) = &case.inputs[0] else {
+        panic!("image must be u8")
+    };
+    let mut other = vec![0f32; usize::from(spec.embed_dim)];
+    dynamind_firmware_config::instruction::encode("push the yellow block to the left", &mut other);
+    assert_ne!(f32s(&case.inputs[1]), &other[..]);
+    let (e, _) = Reference::new(&spec, &w).frame(img, &other);
+    let moved = max_err(&e, &case.outputs[0]);
+    assert!(moved > 1e-3, "FiLM moved the embedding by only {moved}");
+}
+
+#[test]
+fn tiny_film_model_exports_fp32_and_int8_through_their_gates() {
+    // FiLM's γ/β projections stay f32 (2·c·D per conv layer, a few KB at this size).
+    exports_both_ways(
+        &data("tiny-trained-film"),
+        CalibrationSource::Dataset(data("tiny-data")),
+        1.8,
     );
 }
 

@@ -8,8 +8,8 @@
 //!
 //! 1. **frame**: `(e_t, w_t) = frame(o_t)`, `e_t ∈ R^D`, `w_t ∈ [0, 1]` (the FrameScorer; the
 //!    graph normalises pixels itself; with [`ModelSpec::encoder_film`] it also takes the
-//!    instruction embedding `q` — the trainer's eval does this, the exporter and the runtime refuse
-//!    such a spec for now). Push `e_t` into the frame ring (capacity `L`).
+//!    instruction embedding `q`, constant over an episode). Push `e_t` into the frame ring
+//!    (capacity `L`).
 //! 2. **fusion** (eq. 2): `S_e += w_t·e_t`, `S_w += w_t`, `n += 1`. When `n == C` the window closes:
 //!    `h = S_e / max(S_w, FUSION_EPS)` is pushed into the dynamics ring (capacity `K`, oldest
 //!    dropped when full), and `S_e, S_w, n` reset to zero.
@@ -53,7 +53,7 @@ pub mod io {
     pub const EMBEDDING: &str = "embedding";
     /// frame graph output: f32 `[1, 1]` in `[0, 1]`.
     pub const SCORE: &str = "score";
-    /// reason graph input: f32 `[1, D]`.
+    /// reason graph input (and frame graph input with `ModelSpec::encoder_film`): f32 `[1, D]`.
     pub const INSTRUCTION: &str = "instruction";
     /// reason graph input: f32 `[1, K, D]`.
     pub const DYNAMICS: &str = "dynamics";
@@ -288,12 +288,6 @@ impl ModelSpec {
             return e(
                 "weighting",
                 "learned or equal (random and random_frame are training/eval ablations; retrain to deploy)",
-            );
-        }
-        if self.encoder_film {
-            return e(
-                "encoder_film",
-                "false (no frame graph conditioned on the instruction is built yet; train without FiLM to deploy)",
             );
         }
         if self.proprio != Proprio::None {
@@ -601,7 +595,14 @@ mod manifest {
             );
             match role {
                 GraphRole::Frame => (
-                    vec![t(IMAGE, DType::U8, &[1, 3, h, w])],
+                    if self.encoder_film {
+                        vec![
+                            t(IMAGE, DType::U8, &[1, 3, h, w]),
+                            t(INSTRUCTION, DType::F32, &[1, d]),
+                        ]
+                    } else {
+                        vec![t(IMAGE, DType::U8, &[1, 3, h, w])]
+                    },
                     vec![
                         t(EMBEDDING, DType::F32, &[1, d]),
                         t(SCORE, DType::F32, &[1, 1]),
@@ -667,18 +668,26 @@ pub(crate) mod tests {
         let mut s = spec();
         s.weighting = Weighting::Equal;
         assert_eq!(s.not_deployable(), None, "equal weighting runs");
+        s.encoder_film = true;
+        assert_eq!(s.not_deployable(), None, "a FiLM encoder runs");
+        let names = |s: &ModelSpec| -> Vec<String> {
+            s.expected_io(GraphRole::Frame)
+                .0
+                .into_iter()
+                .map(|t| t.name)
+                .collect()
+        };
+        assert_eq!(
+            names(&s),
+            [io::IMAGE, io::INSTRUCTION],
+            "and its frame graph takes q"
+        );
+        assert_eq!(names(&spec()), [io::IMAGE]);
         for (field, s) in [
             (
                 "weighting",
                 ModelSpec {
                     weighting: Weighting::RandomFrame,
-                    ..spec()
-                },
-            ),
-            (
-                "encoder_film",
-                ModelSpec {
-                    encoder_film: true,
                     ..spec()
                 },
             ),

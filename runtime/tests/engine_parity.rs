@@ -162,7 +162,6 @@ fn tampered_graph_file_is_refused_naming_the_file() {
 fn a_manifest_spec_the_runtime_cannot_run_is_refused_by_field() {
     for (field, value) in [
         ("weighting", serde_json::json!("random_frame")),
-        ("encoder_film", serde_json::json!(true)),
         ("proprio", serde_json::json!("residual")),
     ] {
         let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
@@ -176,6 +175,66 @@ fn a_manifest_spec_the_runtime_cannot_run_is_refused_by_field() {
         assert!(matches!(e, EngineError::Bundle { .. }), "{msg}");
         assert!(msg.contains(&format!("spec.{field}")), "{field}: {msg}");
     }
+}
+
+#[test]
+fn a_film_bundle_feeds_each_episodes_instruction_to_the_frame_graph() {
+    // The two golden episodes have different instructions, and a FiLM encoder's embedding
+    // depends on it: the actions match only if `reset` hands each episode's q to the frame graph.
+    let spec = ModelSpec {
+        encoder_film: true,
+        ..tiny_spec()
+    };
+    for (precision, bound) in [
+        (Precision::Fp32, 1e-4),
+        (
+            Precision::Int8,
+            dynamind_exporter::ExportOptions::default().int8_max_abs_error,
+        ),
+    ] {
+        let fx = common::bundle(&spec, 13, precision);
+        let mut engine = Engine::load(&fx.bundle).unwrap();
+        let episodes = common::golden(&fx.run);
+        assert_ne!(episodes[0].instruction, episodes[1].instruction);
+        let err = max_error(&mut engine, &episodes);
+        assert!(err <= bound, "{precision:?}: max abs action error {err}");
+        if precision == Precision::Fp32 {
+            // The same frames under the other episode's instruction act differently.
+            let ep = &episodes[0];
+            engine.reset(&episodes[1].instruction).unwrap();
+            let moved = ep
+                .images
+                .iter()
+                .zip(&ep.actions)
+                .map(|(img, want)| {
+                    let got = engine.step(img).unwrap();
+                    got.iter()
+                        .zip(want)
+                        .map(|(g, w)| (g - w).abs())
+                        .fold(0f32, f32::max)
+                })
+                .fold(0f32, f32::max);
+            assert!(
+                moved > 1e-3,
+                "the instruction moved the actions by only {moved}"
+            );
+        }
+    }
+    // A manifest that claims FiLM for a frame graph without the instruction input is refused.
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let path = fx.bundle.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["spec"]["encoder_film"] = serde_json::json!(true);
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let msg = Engine::load(&fx.bundle)
+        .err()
+        .expect("must refuse")
+        .to_string();
+    assert!(
+        msg.contains("frame.inputs") && msg.contains("instruction"),
+        "{msg}"
+    );
 }
 
 #[test]

@@ -325,6 +325,12 @@ impl Graphs for TractGraphs {
     type Error = EngineError;
 
     fn set_instruction(&mut self, q: &[f32]) -> Result<(), EngineError> {
+        // A FiLM encoder's frame graph takes q as its second input; it holds for the episode.
+        let frame_q = 1;
+        if self.frame.inputs.len() > frame_q {
+            self.frame
+                .with_input(frame_q, |buf| buf.copy_from_slice(q))?;
+        }
         match &mut self.reason {
             Some(reason) => reason.with_input(0, |buf| buf.copy_from_slice(q)),
             None => Ok(()),
@@ -540,9 +546,10 @@ fn whole_us(us: f64) -> u32 {
     us as u32
 }
 
-/// Names of the graph inputs in the order the engine fills them (kept beside the indices above).
+/// Names of the graph inputs in the order the engine fills them (kept beside the indices above;
+/// the frame graph's instruction only with `ModelSpec::encoder_film`).
 pub const INPUT_ORDER: [(&str, &[&str]); 3] = [
-    ("frame", &[io::IMAGE]),
+    ("frame", &[io::IMAGE, io::INSTRUCTION]),
     (
         "reason",
         &[io::INSTRUCTION, io::DYNAMICS, io::DYNAMICS_MASK],

@@ -236,6 +236,11 @@ impl Graphs for PeerGraphs {
     type Error = PeerError;
 
     fn set_instruction(&mut self, q: &[f32]) -> Result<(), PeerError> {
+        // A FiLM encoder's frame graph takes q as its second input; it holds for the episode.
+        let frame_q = 1;
+        if self.frame.inputs.len() > frame_q {
+            self.frame.input_f32(frame_q)?.copy_from_slice(q);
+        }
         if let Some(reason) = &mut self.reason {
             reason.input_f32(0)?.copy_from_slice(q);
         }
