@@ -502,8 +502,9 @@ impl Engine {
     }
 
     /// One control tick stepping from `last`: the joint command sent before this tick (the
-    /// measured joint positions before the first). See the model docs, step 5; with
-    /// `action_horizon = 1` the command is the act graph's output and `last` is not read.
+    /// measured joint positions before the first). See the model docs, step 5: `last` replaces
+    /// the engine's own previous command in the action history (they differ when the safety
+    /// filter clamped it); with `action_horizon = 1` this tick's command is the act graph's output.
     pub fn step_from(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError> {
         if image.len() != self.image_len {
             return Err(EngineError::ImageSize {

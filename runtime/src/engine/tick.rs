@@ -177,9 +177,11 @@ impl TickState {
         Some(j)
     }
 
-    /// One control tick on `image`, stepping from `last` (the joint command before this tick; at
-    /// an episode's first tick the measured joint positions; only read when `action_horizon > 1`).
-    /// Returns the command: joint commands in rad, then the gripper logit.
+    /// One control tick on `image`, stepping from `last`: the joint command sent before this tick
+    /// (at an episode's first tick the measured joint positions). After the first tick it is
+    /// also the previous action slot's joints, so a command the safety filter clamped enters the
+    /// history as sent; with `action_horizon > 1` the command steps from it. Returns the command:
+    /// joint commands in rad, then the gripper logit.
     pub fn step<G: Graphs>(
         &mut self,
         graphs: &mut G,
@@ -191,6 +193,15 @@ impl TickState {
             tick: self.tick,
             ..TickReport::default()
         };
+
+        // 0. The previous tick's action slot holds what was sent, `last`: the safety filter may
+        // have clamped this state's own command (with nothing in between they are equal).
+        let g = self.command.len() - 1;
+        if self.tick > 0
+            && let Some(slot) = self.actions.newest_mut()
+        {
+            slot[..g].copy_from_slice(last);
+        }
 
         // 1. frame → e_t, w_t, straight into a new slot of the frame ring.
         let t0 = Instant::now();
@@ -242,7 +253,6 @@ impl TickState {
         report.act_us = us(t0);
 
         // 5. the command (1/H of the way from `last`), fed back with the gripper as 1.0/0.0.
-        let g = self.command.len() - 1;
         joint_command(&self.action, last, self.horizon, &mut self.command[..g]);
         self.command[g] = self.action[g];
         if let Some(slot) = self.actions.newest_mut() {
@@ -396,10 +406,31 @@ mod tests {
             "the raw output is kept for parity checks"
         );
         assert_eq!(g.joints[2], vec![c0, c1, 0.0], "commands fed back");
-        // H = 1 ignores `last`: the command is the output itself.
+        // H = 1: the command is the output itself, whatever `last` is.
         let mut st1 = TickState::new(&self::spec());
         st1.reset(&mut g, "x").unwrap();
         assert_eq!(st1.step(&mut g, &[1], &[20.0], &mut rep).unwrap()[0], 100.0);
+    }
+
+    #[test]
+    fn the_action_ring_holds_what_was_sent_not_what_was_asked() {
+        // The fake asks for 100 every tick; the safety filter lets only 0.08 through, and the
+        // next tick is stepped from that. The act graph must see 0.08 as the action taken, for
+        // every horizon, since that is where the arm was sent.
+        for h in [1u8, 4] {
+            let mut spec = spec();
+            spec.action_horizon = h;
+            let mut st = TickState::new(&spec);
+            let mut g = Fake::default();
+            st.reset(&mut g, "x").unwrap();
+            let mut rep = TickReport::default();
+            let asked = st.step(&mut g, &[1], &[0.0], &mut rep).unwrap()[0];
+            assert!(asked > 20.0, "H = {h}: asked {asked}");
+            st.step(&mut g, &[2], &[0.08], &mut rep).unwrap();
+            st.step(&mut g, &[3], &[0.16], &mut rep).unwrap();
+            assert_eq!(g.joints[1], vec![0.08, 0.0], "H = {h}");
+            assert_eq!(g.joints[2], vec![0.08, 0.16, 0.0], "H = {h}");
+        }
     }
 
     #[test]
