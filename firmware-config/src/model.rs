@@ -36,9 +36,9 @@
 //!    (Trained on the demonstrations' command `H − 1` ticks ahead, a policy moving at the expert's
 //!    speed predicts `a_t = c_{t−1} + H·v`, so `c_t` steps by `v`; near a goal it slows down.)
 //!    What is fed back into the ring is the command as sent — `c_t`, or what the runtime's
-//!    safety filter let through of it (the next tick's `c_{t}` is the last command sent, and it
-//!    replaces the slot's joints), and the gripper as 1.0 (closed) or 0.0 (open), the decision,
-//!    not the logit. A policy's history therefore says where the arm was told to go.
+//!    safety filter let through of it (the runtime steps the next tick from the last command
+//!    sent, which then replaces the slot's joints) — and the gripper as 1.0 (closed) or 0.0
+//!    (open), the decision, not the logit. The history says where the arm was told to go.
 //!
 //! Episode start resets the rings and sums. Every graph has fixed shapes (`[1, …]`).
 
