@@ -71,6 +71,10 @@
 //! | | reason | 4.5e-7 | 1.7e-2 | 300 | 670 | 791 | 224 |
 //! | | act | 3.3e-6 | 1.6e-2 (gripper 100%) | 349 | 735 | 793 | 321 |
 //! | | total | | | | | 2551 | 816 (3.13×) |
+//! | e49 (`runs/compare-film/dynamind-s0`: FiLM, keypoint head, convs 16/32/32; 2026-12-18, debug build beside two trainings, so no timings), 213 cases, int8 calibrated on `data/big3200` | frame | 2.9e-6 | 1.2e-1 | | | 267 | 159 |
+//! | | reason | 2.4e-6 | 2.7e-2 | | | 789 | 223 |
+//! | | act | 6.7e-6 | 3.2e-2 (gripper 100%) | | | 792 | 320 |
+//! | | total | | | | | 1848 | 702 (2.63×) |
 //! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |
