@@ -117,10 +117,6 @@ fn write_png(rows: &[(Vec<f32>, Vec<usize>)], path: &Path) -> anyhow::Result<()>
             }
         }
     }
-    let file = std::io::BufWriter::new(std::fs::File::create(path)?);
-    let mut enc = png::Encoder::new(file, W as u32, hgt as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&img)?;
+    dynamind_trainer::plot::write_rgb(path, W, hgt, &img)?;
     Ok(())
 }

@@ -113,10 +113,15 @@ pub fn render(rows: &[LogRow]) -> (usize, usize, Vec<u8>) {
 /// Write the loss plot PNG.
 pub fn write_png(rows: &[LogRow], path: &Path) -> std::io::Result<()> {
     let (w, h, img) = render(rows);
+    write_rgb(path, w, h, &img)
+}
+
+/// Write an RGB buffer (`w × h`, 3 bytes per pixel) as an 8-bit PNG.
+pub fn write_rgb(path: &Path, w: usize, h: usize, img: &[u8]) -> std::io::Result<()> {
     let file = std::io::BufWriter::new(std::fs::File::create(path)?);
     let mut enc = png::Encoder::new(file, w as u32, h as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
     let mut wr = enc.write_header().map_err(std::io::Error::other)?;
-    wr.write_image_data(&img).map_err(std::io::Error::other)
+    wr.write_image_data(img).map_err(std::io::Error::other)
 }

@@ -183,13 +183,18 @@ pub struct FitArgs {
     pretrained_from: Option<PathBuf>,
 }
 
+/// A training configuration file (`--config`, or a run's `config.json`).
+fn read_config(path: &Path) -> anyhow::Result<TrainConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a training configuration", path.display()))
+}
+
 fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     let mut cfg = match &a.config {
         Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let mut c: TrainConfig = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not a training configuration", p.display()))?;
+            let mut c = read_config(p)?;
             c.steps = a.steps;
             c.seed = a.seed;
             c
@@ -528,11 +533,7 @@ pub struct GoldenArgs {
 /// Run `golden`: rewrite a run's `golden.safetensors` from its saved weights, as `fit` writes it
 /// at the end (for runs trained before the golden file carried what their graphs now need).
 pub fn golden(a: GoldenArgs) -> anyhow::Result<()> {
-    let path = a.run.join(CONFIG_FILE);
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let cfg: TrainConfig = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a training configuration", path.display()))?;
+    let cfg = read_config(&a.run.join(CONFIG_FILE))?;
     let mut episodes = load_dataset(&a.data, &cfg.spec)?;
     if let Some(n) = a.max_episodes {
         episodes.truncate(n.max(1));
