@@ -65,8 +65,13 @@ fn main() -> anyhow::Result<()> {
         };
         for t in 0..t_n {
             let img = images.data()[t * px..(t + 1) * px].to_vec();
+            let mut inputs = vec![Value::U8(img)];
+            if spec.encoder_film {
+                // A FiLM encoder's frame graph reads the instruction too.
+                inputs.push(Value::F32(q.clone()));
+            }
             let fc = Case {
-                inputs: vec![Value::U8(img)],
+                inputs,
                 outputs: vec![],
             };
             let out = check::run(&plans[&GraphRole::Frame], &spec, GraphRole::Frame, &fc)?;

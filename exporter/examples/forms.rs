@@ -75,6 +75,7 @@ fn main() -> anyhow::Result<()> {
                 projections: LinearForm::WeightOnly,
                 actor_proj: LinearForm::WeightOnly,
                 action_io: LinearForm::WeightOnly,
+                film: LinearForm::WeightOnly,
             },
         ),
     ];

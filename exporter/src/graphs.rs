@@ -112,17 +112,33 @@ impl<'a> G<'a> {
                 }
             }
         }
-        let bias = self.b.weight_f32(&format!("{name}.bias"), &[dout], &bdata);
+        self.matmul_add(x, name, &wdata, din, dout, &bdata, form)
+    }
+
+    /// `x [n, din] · W + b` in the given form, for weights `w [din, dout]` and bias `b [dout]`
+    /// stored under `name` (`name.weight` in f32, `name.weight_quantized` in u8, `name.bias`).
+    #[allow(clippy::too_many_arguments)]
+    fn matmul_add(
+        &mut self,
+        x: &str,
+        name: &str,
+        wdata: &[f32],
+        din: usize,
+        dout: usize,
+        bdata: &[f32],
+        form: LinearForm,
+    ) -> String {
+        let bias = self.b.weight_f32(&format!("{name}.bias"), &[dout], bdata);
         match form {
             LinearForm::Float => {
                 let w = self
                     .b
-                    .weight_f32(&format!("{name}.weight"), &[din, dout], &wdata);
+                    .weight_f32(&format!("{name}.weight"), &[din, dout], wdata);
                 let y = self.b.op("MatMul", &[x, &w], vec![]);
                 self.b.op("Add", &[&y, &bias], vec![])
             }
             LinearForm::WeightOnly => {
-                let (w, scales) = self.quantized_weight(name, &wdata, din, dout);
+                let (w, scales) = self.quantized_weight(name, wdata, din, dout);
                 let s = self.b.const_f32("w_scale", &[dout], &scales);
                 let z = self
                     .b
@@ -140,7 +156,7 @@ impl<'a> G<'a> {
                 // common zero point 128 and per-column scales, so MatMulInteger sees u8×u8 with
                 // scalar zero points (tract's integer einsum) and the per-column scale is a plain
                 // f32 multiply afterwards.
-                let (w, scales) = self.quantized_weight(name, &wdata, din, dout);
+                let (w, scales) = self.quantized_weight(name, wdata, din, dout);
                 let wzp = self.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
                 let dq = self.b.op_multi("DynamicQuantizeLinear", &[x], 3);
                 let acc = self
@@ -198,13 +214,9 @@ impl<'a> G<'a> {
         let b_gamma: Vec<f32> = bs[..c].iter().map(|b| b + 1.0).collect();
         let b_beta = bs[c..].to_vec();
         let c_i = c as i64;
+        let form = self.forms.film;
         let mut affine = |part: &str, wv: &[f32], bv: &[f32]| {
-            let wn = self
-                .b
-                .weight_f32(&format!("{name}.{part}.weight"), &[d, c], wv);
-            let bn = self.b.weight_f32(&format!("{name}.{part}.bias"), &[c], bv);
-            let y = self.b.op("MatMul", &[q, &wn], vec![]);
-            let y = self.b.op("Add", &[&y, &bn], vec![]);
+            let y = self.matmul_add(q, &format!("{name}.{part}"), wv, d, c, bv, form);
             self.b.reshape(&y, &[1, c_i, 1, 1])
         };
         let gamma = affine("gamma", &w_gamma, &b_gamma);

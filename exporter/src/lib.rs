@@ -27,12 +27,20 @@
 //! | layer | int8 form | why |
 //! |---|---|---|
 //! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
-//! | FiLM (`spec.encoder_film`) | each `QLinearConv` outputs u8 around 128 (signed, calibrated range), then `DequantizeLinear` → `x·(1+γ)+β` in f32 → ReLU → `QuantizeLinear` (u8, zero point 0, calibrated after FiLM with each frame's instruction) into the next conv; γ, β = `q·W + b` in f32 | γ and β depend on the graph input `q`, so they cannot fold into the conv's static scales; the f32 pass is elementwise over one feature map |
+//! | FiLM (`spec.encoder_film`) | each `QLinearConv` outputs u8 around 128 (signed, calibrated range), then `DequantizeLinear` → `x·(1+γ)+β` in f32 → ReLU → `QuantizeLinear` (u8, zero point 0, calibrated after FiLM with each frame's instruction) into the next conv; γ, β = `q·W + b` in f32 compute, `W` stored in u8 (weight-only: `DequantizeLinear` of a constant, which tract folds at load) | γ and β depend on the graph input `q`, so they cannot fold into the conv's static scales; the f32 pass is elementwise over one feature map |
 //! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
 //! | attention q/k/v/o + cross v/o, feed-forward, reasoner instr_proj + head | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels, no calibration needed for transformer activations; these are most of the transformer weights, so the ≥ 3× size target needs them |
-//! | actor goal/frame projections | f32 | alone they gave 6.7e-2 of the trained demo's action error (their per-tensor activation scale is set by outlier features); in f32 the act error drops 6.5e-2 → 1.6e-2 and the bundle stays 3.1× smaller |
-//! | FrameScorer, actor action_proj/head (1.3% and 0.4% of the weights) | f32 | quantiser ops cost more than the few KB they save; the action layers add 1.7e-2 error straight onto the action |
+//! | actor goal/frame projections | f32 compute, u8 weights (weight-only) | in int8 compute alone they gave 6.7e-2 of the trained demo's action error (their per-tensor activation scale is set by outlier features); f32 compute drops the act error 6.5e-2 → 1.6e-2 |
+//! | FrameScorer | f32 compute, u8 weights (weight-only) | quantiser ops cost more than int8 compute saves at this size |
+//! | actor action_proj/head (0.4% of the weights) | f32 | they add 1.7e-2 error straight onto the action |
 //! | LayerNorm, Softmax, attention scores, residual adds, mask selection | f32 | Softmax/LayerNorm must never sit between Q/DQ in tract 0.23.10 |
+//!
+//! Weight-only storage for the f32-compute layers came with the FiLM keypoint demo model: with
+//! those weights in f32 its int8 bundle was 2.63× smaller than fp32 (702 KB, a third of it f32
+//! weights); weight-only makes it 3.51× (526 KB) for 0.146 instead of 0.123 max embedding error
+//! and 0.038 instead of 0.032 act error (e49, 213 golden cases). Its closed loop through the
+//! runtime, 20 reach episodes: 8/20 against 9/20 (`dynamind demo --bundle B --episodes 20
+//! --families reach`).
 //!
 //! Weights are u8 with zero point 128 (symmetric ±127) and one f32 scale per output channel;
 //! both operands of every integer op are u8 with scalar zero points, the combination tract
@@ -41,8 +49,8 @@
 //! ## Measured (2026-12-13, this 2-core x86 build machine shared with four other builds, load
 //! 2–9, single-threaded tract, dev profile = dependencies at opt-level 2)
 //!
-//! Per layer kind, on the trained `runs/demo` (D = 128, 64×64, convs 16/32/64/64, K = 16, L = 8,
-//! 800 steps): tract median of 300 runs and max abs error vs the trainer's golden, one layer kind
+//! Per layer kind, on the first trained demo model (then `runs/demo`; D = 128, 64×64, flatten
+//! head, convs 16/32/64/64, K = 16, L = 8, 800 steps): tract median of 300 runs and max abs error vs the trainer's golden, one layer kind
 //! switched to int8 at a time (`cargo run -p dynamind-exporter --example forms -- runs/demo 300`;
 //! calibration on the golden frames; timings vary ±20% with the machine's load):
 //!
@@ -67,23 +75,25 @@
 //!
 //! | run | graph | fp32 err | int8 err | fp32 µs | int8 µs | fp32 KB | int8 KB |
 //! |---|---|---|---|---|---|---|---|
-//! | `runs/demo`, 158 cases, int8 calibrated on `data/demo` | frame | 7.5e-8 | 1.9e-3 | 607 | 1185 | 966 | 270 |
+//! | the first demo model (above), 158 cases, int8 calibrated on `data/demo` | frame | 7.5e-8 | 1.9e-3 | 607 | 1185 | 966 | 270 |
 //! | | reason | 4.5e-7 | 1.7e-2 | 300 | 670 | 791 | 224 |
 //! | | act | 3.3e-6 | 1.6e-2 (gripper 100%) | 349 | 735 | 793 | 321 |
 //! | | total | | | | | 2551 | 816 (3.13×) |
-//! | e49 (`runs/compare-film/dynamind-s0`: FiLM, keypoint head, convs 16/32/32; 2026-12-18, debug build beside two trainings, so no timings), 213 cases, int8 calibrated on `data/big3200` | frame | 2.9e-6 | 1.2e-1 | | | 267 | 159 |
-//! | | reason | 2.4e-6 | 2.7e-2 | | | 789 | 223 |
-//! | | act | 6.7e-6 | 3.2e-2 (gripper 100%) | | | 792 | 320 |
-//! | | total | | | | | 1848 | 702 (2.63×) |
+//! | `runs/demo` since 2026-12-18 (e49: FiLM, keypoint head, convs 16/32/32; debug build beside two trainings, so no timings), 213 cases, int8 calibrated on `data/big3200`; int8 with the weight-only layers (before: in f32) | frame | 2.9e-6 | 1.5e-1 (1.2e-1) | | | 267 | 77 (159) |
+//! | | reason | 2.4e-6 | 2.7e-2 (2.7e-2) | | | 789 | 223 (223) |
+//! | | act | 6.7e-6 | 3.8e-2 (3.2e-2; gripper 100%) | | | 792 | 225 (320) |
+//! | | total | | | | | 1848 | 526, 3.51× (702, 2.63×) |
 //! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |
 //!
 //! End to end (each bundle run tick by tick over the golden episodes, its own embeddings,
 //! dynamics and actions fed back through the rings as the runtime does; `cargo run -p
-//! dynamind-exporter --example end_to_end -- runs/demo BUNDLE`, 2 episodes, 70 ticks): fp32
-//! 7.9e-6 rad max joint-target error; int8 0.226 rad (the earlier all-but-scorer forms: 0.372 rad,
-//! the runtime's committed `demo-int8` measures the same); gripper agreement 100% for all.
+//! dynamind-exporter --example end_to_end -- runs/demo BUNDLE`, 2 episodes, 70 ticks, first demo
+//! model): fp32 7.9e-6 rad max joint-target error; int8 0.226 rad (the earlier all-but-scorer
+//! forms: 0.372 rad, the runtime's committed `demo-int8` measured the same); gripper agreement
+//! 100% for all. The FiLM demo model (2 episodes, 94 ticks): fp32 1.6e-6 rad, int8 0.125 rad
+//! (0.105 with its f32-compute layers' weights in f32), gripper 100%.
 //! No single graph dominates: swapping one int8 graph for its fp32 one gives 0.194 (frame),
 //! 0.194 (reason), 0.136 rad (act).
 //!

@@ -15,7 +15,8 @@ pub enum LinearForm {
     /// DynamicQuantizeLinear on the activation + MatMulInteger with u8 per-column weights.
     DynamicInt8,
     /// u8 weights + DequantizeLinear + f32 MatMul: int8 storage only (tract folds the
-    /// dequantisation at load, so it computes in f32). Measured for comparison, not int8 compute.
+    /// dequantisation at load, so it computes in f32). For the layers the int8 bundle keeps in
+    /// f32 compute ([`Forms::INT8`]).
     WeightOnly,
 }
 
@@ -47,6 +48,8 @@ pub struct Forms {
     pub actor_proj: LinearForm,
     /// The layers on the action vector (`actor.action_proj` `[A, D]`, `actor.head` `[D, A]`).
     pub action_io: LinearForm,
+    /// A FiLM encoder's γ and β layers (`encoder.films.{i}`, `[D, c]` each, on the instruction).
+    pub film: LinearForm,
 }
 
 impl Forms {
@@ -60,6 +63,7 @@ impl Forms {
         projections: LinearForm::Float,
         actor_proj: LinearForm::Float,
         action_io: LinearForm::Float,
+        film: LinearForm::Float,
     };
 
     /// Every conv and linear layer in int8 compute.
@@ -72,17 +76,21 @@ impl Forms {
         projections: LinearForm::DynamicInt8,
         actor_proj: LinearForm::DynamicInt8,
         action_io: LinearForm::DynamicInt8,
+        film: LinearForm::DynamicInt8,
     };
 
     /// The int8 bundle's forms, chosen by measurement (crate docs): every conv and linear layer
     /// in int8 compute except the FrameScorer and the layers on the action vector (tiny: 1.3% and
-    /// 0.4% of the weights, more quantiser cost and error than saving) and the actor's goal/frame
-    /// projections (alone they gave 6.7e-2 of the trained demo's action error; in f32 the act
-    /// error halves and the bundle stays 3.1x smaller).
+    /// 0.4% of the weights, more quantiser cost and error than saving), the actor's goal/frame
+    /// projections (alone they gave 6.7e-2 of the trained demo's action error) and FiLM's γ/β
+    /// (on the instruction, which needs no int8 compute). Those compute in f32, and all but the
+    /// action layers store their weights in u8 (weight-only): in f32 they made a FiLM keypoint
+    /// model's int8 bundle only 2.6× smaller than its fp32 one, the weights being a third of it.
     pub const INT8: Forms = Forms {
-        scorer: LinearForm::Float,
+        scorer: LinearForm::WeightOnly,
         action_io: LinearForm::Float,
-        actor_proj: LinearForm::Float,
+        actor_proj: LinearForm::WeightOnly,
+        film: LinearForm::WeightOnly,
         ..Forms::ALL_INT8
     };
 

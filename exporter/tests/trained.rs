@@ -193,11 +193,12 @@ fn reference_reproduces_the_trainers_film_golden() {
 
 #[test]
 fn tiny_film_model_exports_fp32_and_int8_through_their_gates() {
-    // FiLM's γ/β projections stay f32 (2·c·D per conv layer, a few KB at this size).
+    // 2.17× measured: at D = 32 the f32 biases, LayerNorms and scales are a larger share than in
+    // the demo-sized model (3.5×); FiLM's γ/β are stored in u8 like the other weights.
     exports_both_ways(
         &data("tiny-trained-film"),
         CalibrationSource::Dataset(data("tiny-data")),
-        1.8,
+        2.1,
     );
 }
 
