@@ -10,18 +10,14 @@
 # Then: cargo run --release -p dynamind-runtime --bin dynamind -- demo
 set -euo pipefail
 cd "$(dirname "$0")/.."
-DATA=${1:-data/demo}
+DATA=${1:-data/big3200}
 RUN=${2:-runs/demo}
 
 if [ ! -f "$RUN/model.safetensors" ]; then
   scripts/make-demo-model.sh "$DATA" "$RUN"
 fi
-if [ ! -f "$DATA/index.json" ]; then
-  # The data set is not committed; record it again (same seed, same bytes) for int8 calibration.
-  cargo build -p dynamind-sim --bins
-  target/debug/dynamind-sim record --tasks reach,pick_place_bin,pick_place_zone,push \
-    --episodes 400 --seed 1 --out "$DATA"
-fi
+# The data set is not committed; record it again (same seed, same bytes) for int8 calibration.
+scripts/record-demo-data.sh "$DATA"
 
 cargo build -p dynamind-exporter --bin dynamind-export
 nice -n 10 target/debug/dynamind-export --run "$RUN" --out runtime/bundles/demo-int8 \

@@ -57,7 +57,8 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 /// The exporter gates each int8 graph on the golden *inputs* (max abs error ≤ 0.25 per output,
 /// gripper agreement ≥ 0.9). Run as an engine, each tick's int8 embeddings, dynamics and goal feed
 /// the next ticks, so the error compounds through the rings: measured: 0.372 rad max on a joint target
-/// with the first runs/demo model, 0.166 with the current one (72-tick episode), gripper 100 %.
+/// with the first runs/demo model, 0.166 with the second, 0.439 with the current FiLM model (its
+/// int8 frame graph is the least exact: 0.146 max embedding error per graph), gripper 100 %.
 /// This test holds the gripper to the exporter's gate and the end-to-end joint error to twice the
 /// per-graph gate; closed-loop success (dynamind demo vs dynamind-train eval) is the real criterion.
 #[test]
