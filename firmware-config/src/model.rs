@@ -247,12 +247,15 @@ pub const CONV_PADDING: usize = 1;
 
 impl ModelSpec {
     /// The default demo model: D = 128, C = 4, K = 16, L = 8, 64×64 images, 3 joints, 4 heads,
-    /// 1 layer, feed-forward 256, scorer hidden 64, convs [16, 32, 64, 64] with stride 2.
+    /// 1 layer, feed-forward 256, scorer hidden 64; an encoder of convs [16, 32, 32] with strides
+    /// [2, 2, 1], conditioned on the instruction (FiLM after every conv) and read out as
+    /// keypoints (spatial softmax). This is the spec of the trainer's default recipe, the one its
+    /// README's results table measures best (FiLM is what lets the encoder find the named block).
     pub fn demo() -> Self {
         let mut conv_channels = heapless::Vec::new();
         let mut conv_strides = heapless::Vec::new();
-        for (c, s) in [(16, 2), (32, 2), (64, 2), (64, 2)] {
-            // Capacity 8 ≥ 4 layers.
+        for (c, s) in [(16, 2), (32, 2), (32, 1)] {
+            // Capacity 8 ≥ 3 layers.
             let _ = conv_channels.push(c);
             let _ = conv_strides.push(s);
         }
@@ -272,8 +275,8 @@ impl ModelSpec {
             scorer_hidden: 64,
             conv_channels,
             conv_strides,
-            encoder_head: EncoderHead::Flatten,
-            encoder_film: false,
+            encoder_head: EncoderHead::SpatialSoftmax,
+            encoder_film: true,
             proprio: Proprio::None,
             action_horizon: 1,
             instruction_encoder: InstructionEncoder::HashV1,
@@ -645,8 +648,13 @@ pub(crate) mod tests {
     fn conv_geometry() {
         let s = spec();
         s.validate().unwrap();
-        assert_eq!(s.conv_output_hw(), (4, 4));
-        assert_eq!(s.conv_flat_dim(), 1024);
+        assert_eq!(s.conv_output_hw(), (15, 15), "64→32→16→15");
+        assert_eq!(s.conv_flat_dim(), 32 * 15 * 15);
+        let mut four = s.clone();
+        four.conv_channels = heapless::Vec::from_slice(&[16, 32, 64, 64]).unwrap();
+        four.conv_strides = heapless::Vec::from_slice(&[2, 2, 2, 2]).unwrap();
+        assert_eq!(four.conv_output_hw(), (4, 4), "64→32→16→8→4");
+        assert_eq!(four.conv_flat_dim(), 1024);
         let mut lorel = s.clone();
         lorel.conv_channels =
             heapless::Vec::from_slice(&[32, 32, 64, 64, 128, 128, 256, 256]).unwrap();
@@ -670,7 +678,7 @@ pub(crate) mod tests {
         let mut s = spec();
         s.weighting = Weighting::Equal;
         assert_eq!(s.not_deployable(), None, "equal weighting runs");
-        s.encoder_film = true;
+        assert!(s.encoder_film, "the demo model is FiLM");
         assert_eq!(s.not_deployable(), None, "a FiLM encoder runs");
         let names = |s: &ModelSpec| -> Vec<String> {
             s.expected_io(GraphRole::Frame)
@@ -684,7 +692,11 @@ pub(crate) mod tests {
             [io::IMAGE, io::INSTRUCTION],
             "and its frame graph takes q"
         );
-        assert_eq!(names(&spec()), [io::IMAGE]);
+        let plain = ModelSpec {
+            encoder_film: false,
+            ..spec()
+        };
+        assert_eq!(names(&plain), [io::IMAGE], "without FiLM it does not");
         for (field, s) in [
             (
                 "weighting",

@@ -555,6 +555,8 @@ pub fn tiny_spec() -> ModelSpec {
     s.scorer_hidden = 8;
     s.conv_channels = heapless::Vec::from_slice(&[8, 8]).expect("2 ≤ 8");
     s.conv_strides = heapless::Vec::from_slice(&[2, 2]).expect("2 ≤ 8");
+    s.encoder_head = EncoderHead::Flatten;
+    s.encoder_film = false;
     s
 }
 
@@ -778,14 +780,15 @@ mod tests {
         got.sort();
         let mut want: Vec<(String, Vec<usize>)> = Vec::new();
         let mut add = |n: &str, s: &[usize]| want.push((n.to_string(), s.to_vec()));
-        for (i, (c_in, c_out)) in [(3, 16), (16, 32), (32, 64), (64, 64)]
-            .into_iter()
-            .enumerate()
-        {
+        for (i, (c_in, c_out)) in [(3, 16), (16, 32), (32, 32)].into_iter().enumerate() {
             add(&format!("encoder.convs.{i}.weight"), &[c_out, c_in, 4, 4]);
             add(&format!("encoder.convs.{i}.bias"), &[c_out]);
+            // FiLM: γ and β of every channel, linear in q.
+            add(&format!("encoder.films.{i}.weight"), &[128, 2 * c_out]);
+            add(&format!("encoder.films.{i}.bias"), &[2 * c_out]);
         }
-        add("encoder.fc.weight", &[1024, 128]);
+        // Keypoint head: x, y and the peak logit of every channel of the last conv.
+        add("encoder.fc.weight", &[3 * 32, 128]);
         add("encoder.fc.bias", &[128]);
         add("scorer.fc1.weight", &[128, 64]);
         add("scorer.fc1.bias", &[64]);

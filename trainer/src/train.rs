@@ -209,6 +209,26 @@ impl TrainConfig {
         }
     }
 
+    /// The default recipe, what `dynamind-train fit` trains without `--config`: the demo spec
+    /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
+    /// found it needs: 1800 steps of encoder pre-training on the frame read-outs (block
+    /// positions, measured joints, and the named block at weight 8), those read-outs kept on
+    /// during policy training with a tenth of the policy's gradient into the encoder, the first
+    /// window's ticks weighted 10 in the action loss, and the hybrid goal reaching the predicted
+    /// dynamics after a fifth of the steps. `recipe(2500, 0)` is `runs/demo`'s configuration.
+    pub fn recipe(steps: usize, seed: u64) -> Self {
+        let mut c = Self::new(ModelSpec::demo(), steps, seed);
+        c.loss_weights.target_aux = 1.0;
+        c.loss_weights.blocks_aux = 1.0;
+        c.loss_weights.joints_aux = 1.0;
+        c.loss_weights.frame_target_aux = 8.0;
+        c.hybrid.decay_steps = steps / 5;
+        c.encoder_grad_scale = 0.1;
+        c.encoder_pretrain_steps = 1800;
+        c.first_window_action_weight = 10.0;
+        c
+    }
+
     /// Check the run can be executed; names the field that is wrong.
     pub fn validate(&self) -> Result<(), String> {
         self.spec.validate().map_err(|e| e.to_string())?;
@@ -1135,6 +1155,18 @@ mod tests {
             mean(&cons[50..]) < mean(&cons[..10]),
             "consistency loss must fall too"
         );
+    }
+
+    #[test]
+    fn the_default_recipe_is_what_trained_the_committed_demo_model() {
+        // runs/demo is the model the runtime's bundles come from (runtime/bundles/SOURCE); its
+        // config.json was written by `fit`. Without --config, `fit` trains exactly this.
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../runs/demo/config.json");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let demo: TrainConfig = serde_json::from_str(&text).unwrap();
+        assert_eq!(demo, TrainConfig::recipe(2500, 0));
+        assert_eq!(demo.spec, ModelSpec::demo());
     }
 
     #[test]

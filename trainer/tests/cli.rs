@@ -248,7 +248,12 @@ fn bad_input_is_refused_with_a_reason() {
     let out = bin()
         .args(["fit", "--data", "x", "--out"])
         .arg(tmp.path().join("r"))
-        .args(["--pretrained-from", "elsewhere"])
+        .args([
+            "--encoder-pretrain-steps",
+            "0",
+            "--pretrained-from",
+            "elsewhere",
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());

@@ -11,7 +11,6 @@ use dynamind_trainer::files::{
 };
 use dynamind_trainer::infer::Stepper;
 use dynamind_trainer::losses::SeqReduce;
-use dynamind_trainer::model::default_spec;
 use dynamind_trainer::train::{
     CHECKPOINT_DIR, CSV_HEADER, LogRow, PretrainKey, TrainConfig, Trainer,
 };
@@ -68,14 +67,15 @@ pub struct FitArgs {
     /// Run directory to create (or to continue with --resume).
     #[arg(long)]
     out: PathBuf,
-    /// Optimiser steps.
-    #[arg(long, default_value_t = 2000)]
+    /// Optimiser steps (policy steps; encoder pre-training comes before them).
+    #[arg(long, default_value_t = 2500)]
     steps: usize,
     /// Seed of initialisation and sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// A full training configuration (JSON, as written to config.json) to start from; the other
-    /// flags below still override it when given.
+    /// flags below still override it when given. Without it: the default recipe
+    /// (`TrainConfig::recipe`, the demo model's).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Model family: the method or a baseline.
@@ -199,7 +199,7 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
             c.seed = a.seed;
             c
         }
-        None => TrainConfig::new(default_spec(), a.steps, a.seed),
+        None => TrainConfig::recipe(a.steps, a.seed),
     };
     if let Some(v) = a.variant {
         cfg.spec.variant = match v {
