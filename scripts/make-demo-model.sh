@@ -1,27 +1,30 @@
 #!/usr/bin/env bash
-# Reproduce runs/demo: record the demonstration data set with the sim, train the default DynaMind
-# spec on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same
-# training run (burn flex backend, seeded init and sampling).
+# Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
+# (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps, then the policy)
+# on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
+# run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with the
+# sha256 in runtime/bundles/SOURCE. (Checked 2026-12-18 through pre-training step 700, whose loss
+# log matched runs/demo's to every printed digit; the whole run was not repeated.)
 #
-#   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]
+#   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]      (default RUN_DIR runs/demo-repro;
+#                                                                 runs/demo is committed)
 #
-# The data set (400 expert episodes of the four single-stage families, ~14 k frames, ~165 MB) is
-# not committed; this command recreates it byte for byte in a few seconds.
+# The data set (scripts/record-demo-data.sh: 3200 expert episodes, 1.3 GB) is not committed;
+# it is recreated byte for byte in a few seconds. Training takes
+# about 40 min alone on a 2-core machine (release build).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-DATA=${1:-data/demo}
-RUN=${2:-runs/demo}
-STEPS=${3:-800}
+DATA=${1:-data/big3200}
+RUN=${2:-runs/demo-repro}
+STEPS=${3:-2500}
 
-cargo build -p dynamind-sim -p dynamind-trainer --bins
-BIN=target/debug
-
-if [ ! -f "$DATA/index.json" ]; then
-  "$BIN/dynamind-sim" record --tasks reach,pick_place_bin,pick_place_zone,push \
-    --episodes 400 --seed 1 --out "$DATA"
-fi
+scripts/record-demo-data.sh "$DATA"
+cargo build --release -p dynamind-trainer --bin dynamind-train
+BIN=target/release
 
 # Training shares the machine; nice keeps interactive work responsive.
 nice -n 10 "$BIN/dynamind-train" fit --data "$DATA" --out "$RUN" --steps "$STEPS" --seed 0
-nice -n 10 "$BIN/dynamind-train" eval --run "$RUN" --episodes 100 --seed 1000 \
-  --families reach,pick_place_bin,pick_place_zone,push
+# Every family (the four single-stage ones and composite), training and held-out phrasings.
+nice -n 10 "$BIN/dynamind-train" eval --run "$RUN" --episodes 100 --seed 1000
+nice -n 10 "$BIN/dynamind-train" eval --run "$RUN" --episodes 100 --seed 1000 --held-out \
+  --name eval-held-out
