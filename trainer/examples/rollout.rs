@@ -6,7 +6,8 @@
 //! policy's last command says each tick what the demonstrator would command from there, and the
 //! summary gives, per tick range and for succeeded / failed episodes, the mean length of the
 //! policy's and the expert's joint step, their cosine, and the share of ticks the policy all but
-//! stands still (step < 0.005 rad) where the expert would move.
+//! stands still (step < 0.005 rad) where the expert would move. The last line counts how far
+//! the episodes got: within `REACH_RADIUS_M` of the first subtask's block, carrying it, success.
 //!
 //! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
 
@@ -36,6 +37,8 @@ fn main() -> anyhow::Result<()> {
     // [succeeded?][tick range] → (ticks, |policy step|, |expert step|, cosine, stalls)
     const RANGES: [usize; 5] = [0, 5, 10, 20, 40];
     let mut acc = [[(0usize, 0f64, 0f64, 0f64, 0usize, 0usize); RANGES.len()]; 2];
+    // Episodes that came within reach of the first subtask's block, carried it, succeeded.
+    let (mut got_near, mut got_carried, mut got_success) = (0usize, 0usize, 0usize);
     for i in 0..n as u64 {
         let s = derive_seed(1000, 1000 * fi + i);
         let mut rng = SimRng::new(s);
@@ -60,6 +63,7 @@ fn main() -> anyhow::Result<()> {
         // Closest approach to the target block and to any other block: tells "went to the wrong
         // block" (instruction grounding) from "went to no block" (localisation, control).
         let (mut min_target, mut min_other) = (f32::MAX, f32::MAX);
+        let (mut near, mut carried) = (false, false);
         println!("== episode {i}: {}", task.instruction(p));
         while !env.done() {
             env.observe(&mut img);
@@ -76,6 +80,10 @@ fn main() -> anyhow::Result<()> {
             let ee = w.end_effector();
             let dist = ((ee[0] - b[0]).powi(2) + (ee[1] - b[1]).powi(2)).sqrt();
             min_target = min_target.min(dist);
+            if w.subtasks_done() == 0 {
+                near |= dist < dynamind_sim::world::REACH_RADIUS_M;
+                carried |= w.carried() == Some(bi);
+            }
             for (j, o) in w.blocks().iter().enumerate() {
                 if j != bi {
                     let d = ((ee[0] - o.pos[0]).powi(2) + (ee[1] - o.pos[1]).powi(2)).sqrt();
@@ -115,6 +123,9 @@ fn main() -> anyhow::Result<()> {
             env.step(&rec.command)?;
         }
         let ok = usize::from(env.success());
+        got_near += usize::from(near);
+        got_carried += usize::from(carried);
+        got_success += ok;
         for (t, pn, en, cos) in ticks {
             let r = RANGES.iter().rposition(|&r0| t >= r0).unwrap();
             let a = &mut acc[ok][r];
@@ -152,5 +163,9 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
+    println!(
+        "phases: {n} episodes; within {} m of the first block {got_near}, carried it {got_carried}, succeeded {got_success}",
+        dynamind_sim::world::REACH_RADIUS_M
+    );
     Ok(())
 }
