@@ -9,11 +9,13 @@ use crate::world::{BLOCK_SIZE_M, Region, World};
 
 /// Table colour.
 const TABLE: [u8; 3] = [205, 195, 175];
-/// Bin rim and floor.
+/// Bin rim.
 const BIN_RIM: [u8; 3] = [70, 50, 35];
-const BIN_FLOOR: [u8; 3] = [140, 115, 90];
-/// Goal zones: left, right.
-const ZONES: [[u8; 3]; 2] = [[130, 215, 225], [245, 175, 120]];
+/// Bin floor, drawn flat and used by nothing else (the trainer finds the bin by it).
+pub const BIN_FLOOR: [u8; 3] = [140, 115, 90];
+/// Goal zones' floors, left and right ([`crate::tasks::Zone`] order), drawn flat and used by
+/// nothing else.
+pub const ZONES: [[u8; 3]; 2] = [[130, 215, 225], [245, 175, 120]];
 const ZONE_EDGE: [u8; 3] = [250, 250, 250];
 const LINK: [u8; 3] = [55, 55, 65];
 const JOINT: [u8; 3] = [20, 20, 25];

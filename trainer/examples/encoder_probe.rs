@@ -57,6 +57,7 @@ fn main() -> anyhow::Result<()> {
         blocks_aux: 1.0,
         joints_aux: 0.0,
         frame_target_aux: 0.0,
+        frame_dest_aux: 0.0,
     };
     let mut net = TrainNet {
         model: DynaMind::new(&spec, &dev, 0),
@@ -85,6 +86,7 @@ fn main() -> anyhow::Result<()> {
             blocks_xy: &xy,
             joints: &[],
             target_xy: &[],
+            dest_xy: &[],
         };
         let loss = frame_aux_loss(heads, e, truth, &every_frame, &blocks_only, &dev);
         acc += scalar(&loss);

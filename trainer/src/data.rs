@@ -7,7 +7,7 @@
 use crate::rng::Rng;
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::ModelSpec;
-use dynamind_sim::tasks::{Colour, Task};
+use dynamind_sim::tasks::{Colour, SubtaskKind, Task};
 use std::path::Path;
 
 /// Number of values per tick in [`Episode::blocks_xy`].
@@ -48,6 +48,35 @@ fn image_positions(frames: &[u8], steps: usize, h: usize, w: usize) -> Vec<f32> 
     blocks
 }
 
+/// The floor colour of the region a subtask of `kind` brings its block to (the bin or a zone), or
+/// `None` for a reach.
+pub fn destination_rgb(kind: SubtaskKind) -> Option<[u8; 3]> {
+    use dynamind_sim::camera::{BIN_FLOOR, ZONES};
+    match kind {
+        SubtaskKind::Reach => None,
+        SubtaskKind::PickPlaceBin => Some(BIN_FLOOR),
+        SubtaskKind::PickPlaceZone(z) | SubtaskKind::Push(z) => Some(ZONES[z as usize]),
+    }
+}
+
+/// [`Episode::dest_xy`] for `steps` frames: the [`centroid`] of the visible floor of the region
+/// drawn in `rgb` (blocks and the arm on it shift it a little), `NaN` without a region.
+fn destination_positions(
+    frames: &[u8],
+    steps: usize,
+    h: usize,
+    w: usize,
+    rgb: Option<[u8; 3]>,
+) -> Vec<f32> {
+    let px = 3 * h * w;
+    (0..steps)
+        .flat_map(|k| {
+            rgb.and_then(|c| centroid(&frames[k * px..(k + 1) * px], h, w, c))
+                .unwrap_or([f32::NAN; 2])
+        })
+        .collect()
+}
+
 /// One demonstration held in memory.
 #[derive(Debug, Clone)]
 pub struct Episode {
@@ -71,6 +100,10 @@ pub struct Episode {
     /// Which of those blocks the instruction names (its first subtask's), if any: the slot of
     /// [`Episode::target_xy`].
     pub named: Option<usize>,
+    /// Per tick `[x, y]` (−1..1) of the region the first subtask brings its block to (the bin or
+    /// a zone; [`destination_rgb`]), `NaN` for a reach or where hidden. The auxiliary target of
+    /// `LossWeights::frame_dest_aux`.
+    pub dest_xy: Vec<f32>,
     /// Ticks before this one are a recovery demonstration's decoy (the data set's
     /// `detour_ticks`): fed to the model as history, never imitated. 0: every tick is the expert's.
     pub imitate_from: usize,
@@ -169,13 +202,16 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
                 ep.joint_positions.len()
             )));
         }
-        let named = Task::from_id(&entry.task)
+        let first = Task::from_id(&entry.task)
             .map_err(|e| mismatch(format!("task id: {e}")))?
             .subtasks
             .first()
-            .and_then(|s| Colour::ALL.iter().position(|&c| c == s.colour));
+            .copied();
+        let named = first.and_then(|s| Colour::ALL.iter().position(|&c| c == s.colour));
+        let dest = first.and_then(|s| destination_rgb(s.kind));
         out.push(Episode {
             blocks_xy: image_positions(&ep.frames, t, h, w),
+            dest_xy: destination_positions(&ep.frames, t, h, w, dest),
             named,
             joints: ep.joint_positions,
             frames: ep.frames,
@@ -229,6 +265,8 @@ pub struct Batch {
     pub target_xy: Vec<f32>,
     /// `[B, T, BLOCKS_XY]` from [`Episode::blocks_xy`].
     pub blocks_xy: Vec<f32>,
+    /// `[B, T, 2]` from [`Episode::dest_xy`].
+    pub dest_xy: Vec<f32>,
     /// `[B, T, J]` from [`Episode::joints`].
     pub joints: Vec<f32>,
 }
@@ -240,6 +278,7 @@ impl Batch {
             blocks_xy: &self.blocks_xy,
             joints: &self.joints,
             target_xy: &self.target_xy,
+            dest_xy: &self.dest_xy,
         }
     }
 }
@@ -271,6 +310,7 @@ pub fn sample_batch(
         imitate: Vec::with_capacity(b * t),
         target_xy: Vec::with_capacity(b * t * 2),
         blocks_xy: Vec::with_capacity(b * t * BLOCKS_XY),
+        dest_xy: Vec::with_capacity(b * t * 2),
         joints: Vec::with_capacity(b * t * (a - 1)),
     };
     for _ in 0..b {
@@ -302,6 +342,9 @@ pub fn sample_batch(
             batch.targets.push(ep.actions[i * a + a - 1]);
             batch.target_xy.extend_from_slice(&ep.target_xy(i));
             batch
+                .dest_xy
+                .extend_from_slice(&ep.dest_xy[2 * i..2 * i + 2]);
+            batch
                 .blocks_xy
                 .extend_from_slice(&ep.blocks_xy[BLOCKS_XY * i..BLOCKS_XY * (i + 1)]);
             batch
@@ -332,6 +375,7 @@ pub fn sample_frames(
         blocks_xy: Vec::with_capacity(n * BLOCKS_XY),
         joints: Vec::with_capacity(n * j),
         target_xy: Vec::with_capacity(n * 2),
+        dest_xy: Vec::with_capacity(n * 2),
     };
     for _ in 0..n {
         let e = rng.below(episodes.len());
@@ -347,6 +391,7 @@ pub fn sample_frames(
             .extend_from_slice(&ep.blocks_xy[i * BLOCKS_XY..(i + 1) * BLOCKS_XY]);
         out.joints.extend_from_slice(&ep.joints[i * j..(i + 1) * j]);
         out.target_xy.extend_from_slice(&ep.target_xy(i));
+        out.dest_xy.extend_from_slice(&ep.dest_xy[2 * i..2 * i + 2]);
     }
     out
 }
@@ -364,6 +409,8 @@ pub struct Frames {
     pub joints: Vec<f32>,
     /// `[n, 2]` from [`Episode::target_xy`].
     pub target_xy: Vec<f32>,
+    /// `[n, 2]` from [`Episode::dest_xy`].
+    pub dest_xy: Vec<f32>,
 }
 
 impl Frames {
@@ -373,6 +420,7 @@ impl Frames {
             blocks_xy: &self.blocks_xy,
             joints: &self.joints,
             target_xy: &self.target_xy,
+            dest_xy: &self.dest_xy,
         }
     }
 }
@@ -386,6 +434,8 @@ pub struct FrameTruth<'a> {
     pub joints: &'a [f32],
     /// `[N, 2]`, the named block ([`Episode::target_xy`]), `NaN` where hidden or none is named.
     pub target_xy: &'a [f32],
+    /// `[N, 2]`, the destination region ([`Episode::dest_xy`]), `NaN` where hidden or none.
+    pub dest_xy: &'a [f32],
 }
 
 /// Each of `rows` instruction embeddings `q [rows, D]` repeated for its `per_row` frames:
@@ -419,6 +469,8 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             let mut actions = vec![0.0; steps * a];
             // The one "block" is the corner the instruction names, in −1..1, and it is named.
             let mut blocks_xy = vec![f32::NAN; BLOCKS_XY * steps];
+            // So is the "destination".
+            let dest_xy = [gx * 2.0 - 1.0, gy * 2.0 - 1.0].repeat(steps);
             // The "joints" are the square's coordinates.
             let mut joints = vec![0.0; steps * (a - 1)];
             for k in 0..steps {
@@ -459,6 +511,7 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
                 family: "synthetic".into(),
                 blocks_xy,
                 named: Some(0),
+                dest_xy,
                 imitate_from: 0,
             }
         })
@@ -526,8 +579,55 @@ mod tests {
             family: String::new(),
             blocks_xy,
             named,
+            dest_xy: vec![f32::NAN; 2],
             imitate_from: 0,
         }
+    }
+
+    #[test]
+    fn destinations_are_where_the_sim_put_the_regions() {
+        // Render sim worlds of every family and compare the destination read-out's target with
+        // the region's centre (the camera maps x → x·w, y → (1 − y)·h). Blocks and the arm on a
+        // region hide part of its floor and shift the centroid; the rim and edge are not floor.
+        use dynamind_sim::camera::Camera;
+        use dynamind_sim::world::World;
+        let cam = Camera::new(64, 64);
+        let mut img = vec![0u8; cam.frame_len()];
+        let (mut checked, mut near) = (0, 0);
+        for (id, region) in [
+            ("pick_place_bin/red", "bin"),
+            ("pick_place_zone/green/left", "left"),
+            ("pick_place_zone/blue/right", "right"),
+            ("push/yellow/left", "left"),
+            ("push/purple/right", "right"),
+            ("reach/red", ""),
+        ] {
+            let task = Task::from_id(id).unwrap();
+            let kind = task.subtasks[0].kind;
+            for seed in 0..6 {
+                let world = World::new(&dynamind_sim::default_config(), &task, seed);
+                cam.render(&world, &mut img);
+                let got = destination_positions(&img, 1, 64, 64, destination_rgb(kind));
+                let r = match region {
+                    "bin" => world.bin(),
+                    "left" => world.zone(dynamind_sim::tasks::Zone::Left),
+                    "right" => world.zone(dynamind_sim::tasks::Zone::Right),
+                    _ => {
+                        assert!(got.iter().all(|v| v.is_nan()), "{id}: a reach has none");
+                        continue;
+                    }
+                };
+                let want = [2.0 * r.center[0] - 1.0, 1.0 - 2.0 * r.center[1]];
+                let err = (got[0] - want[0]).abs().max((got[1] - want[1]).abs());
+                // The region is 0.2 m = 12.8 px wide: within 2 px unless something covers it,
+                // and never off by more than a third of the region.
+                assert!(err < 0.2, "{id} seed {seed}: {got:?} vs {want:?}");
+                near += usize::from(err < 4.0 / 64.0);
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 30);
+        assert!(near >= 24, "only {near} of 30 within 2 px");
     }
 
     #[test]

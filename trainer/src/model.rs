@@ -471,6 +471,9 @@ pub struct AuxHeads {
     /// Frame embedding `e_t` → the named block's image position `[x, y]`; present only when
     /// `LossWeights::frame_target_aux` is on.
     pub frame_target: Option<Linear>,
+    /// Frame embedding `e_t` → the destination region's image position `[x, y]`; present only
+    /// when `LossWeights::frame_dest_aux` is on.
+    pub frame_dest: Option<Linear>,
 }
 
 impl AuxHeads {
@@ -491,6 +494,7 @@ impl AuxHeads {
             blocks: zeros(crate::data::BLOCKS_XY),
             joints: (weights.joints_aux > 0.0).then(|| zeros(spec.action_dim() - 1)),
             frame_target: (weights.frame_target_aux > 0.0).then(|| zeros(2)),
+            frame_dest: (weights.frame_dest_aux > 0.0).then(|| zeros(2)),
         }
     }
 }

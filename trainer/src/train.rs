@@ -48,6 +48,11 @@ pub struct LossWeights {
     /// know which block the instruction names; without it this read-out can only guess.
     #[serde(default)]
     pub frame_target_aux: f32,
+    /// Masked MSE of a linear read-out of each `e_t` to the image position of the region the
+    /// first subtask brings its block to (`Episode::dest_xy`: the bin or a zone); 0 = off. Which
+    /// region depends on the instruction, so, like `frame_target_aux`, it is meant for FiLM.
+    #[serde(default)]
+    pub frame_dest_aux: f32,
 }
 
 impl LossWeights {
@@ -59,7 +64,10 @@ impl LossWeights {
     /// Whether a read-out of the frame embedding `e_t` is trained (what encoder pre-training
     /// trains on).
     pub fn frame_aux(&self) -> bool {
-        self.blocks_aux > 0.0 || self.joints_aux > 0.0 || self.frame_target_aux > 0.0
+        self.blocks_aux > 0.0
+            || self.joints_aux > 0.0
+            || self.frame_target_aux > 0.0
+            || self.frame_dest_aux > 0.0
     }
 }
 
@@ -191,6 +199,7 @@ impl TrainConfig {
                 blocks_aux: 0.0,
                 joints_aux: 0.0,
                 frame_target_aux: 0.0,
+                frame_dest_aux: 0.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
             detach_dynamics: false,
@@ -260,6 +269,7 @@ impl TrainConfig {
             ("loss_weights.blocks_aux", lw.blocks_aux),
             ("loss_weights.joints_aux", lw.joints_aux),
             ("loss_weights.frame_target_aux", lw.frame_target_aux),
+            ("loss_weights.frame_dest_aux", lw.frame_dest_aux),
             ("encoder_grad_scale", self.encoder_grad_scale),
             (
                 "first_window_action_weight",
@@ -283,7 +293,7 @@ impl TrainConfig {
         if self.encoder_pretrain_steps > 0 && !lw.frame_aux() {
             return Err(format!(
                 "encoder_pretrain_steps = {}: pre-training trains the frame read-outs; \
-                 set loss_weights.blocks_aux, joints_aux or frame_target_aux above 0",
+                 set loss_weights.blocks_aux, joints_aux, frame_target_aux or frame_dest_aux above 0",
                 self.encoder_pretrain_steps
             ));
         }
@@ -604,9 +614,9 @@ pub fn scale_grad<const N: usize>(x: Tensor<N>, s: f32) -> Tensor<N> {
 }
 
 /// The weighted frame read-out losses on embeddings `e [N, D]`: every block's image position
-/// (`truth.blocks_xy`, `NaN` = hidden), the joint positions (`truth.joints`) and the named
-/// block's position (`truth.target_xy`), over the frames with `valid[i]`. A weight of 0 (or a
-/// missing head) computes nothing.
+/// (`truth.blocks_xy`, `NaN` = hidden), the joint positions (`truth.joints`), the named
+/// block's position (`truth.target_xy`) and its destination's (`truth.dest_xy`), over the frames
+/// with `valid[i]`. A weight of 0 (or a missing head) computes nothing.
 pub fn frame_aux_loss(
     aux: &AuxHeads,
     e: Tensor<2>,
@@ -617,8 +627,14 @@ pub fn frame_aux_loss(
 ) -> Tensor<1> {
     let n = valid.len();
     let mut l = Tensor::<1>::zeros([1], device);
-    if let (Some(head), true) = (&aux.frame_target, lw.frame_target_aux > 0.0) {
-        let (vals, mut mask) = visible_xy(truth.target_xy);
+    for (head, weight, xy) in [
+        (&aux.frame_target, lw.frame_target_aux, truth.target_xy),
+        (&aux.frame_dest, lw.frame_dest_aux, truth.dest_xy),
+    ] {
+        let Some(head) = head.as_ref().filter(|_| weight > 0.0) else {
+            continue;
+        };
+        let (vals, mut mask) = visible_xy(xy);
         for (m, &v) in mask.iter_mut().zip(valid) {
             *m *= f32::from(u8::from(v));
         }
@@ -627,7 +643,7 @@ pub fn frame_aux_loss(
             tensor(vals, [n, 1, 2], device),
             tensor(mask, [n, 1], device),
         )
-        .mul_scalar(lw.frame_target_aux);
+        .mul_scalar(weight);
     }
     if lw.blocks_aux > 0.0 {
         let (vals, mut mask) = visible_xy(truth.blocks_xy);
@@ -1051,6 +1067,14 @@ pub struct PretrainKey {
     pub optimiser: [f64; 3],
     /// The frame read-outs' weights: blocks, joints, target.
     pub read_outs: [f32; 3],
+    /// The destination read-out's weight; left out of the file at 0, so keys written before it
+    /// existed still match.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dest_read_out: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 impl PretrainKey {
@@ -1081,6 +1105,7 @@ impl PretrainKey {
                 f64::from(cfg.grad_clip),
             ],
             read_outs: [lw.blocks_aux, lw.joints_aux, lw.frame_target_aux],
+            dest_read_out: lw.frame_dest_aux,
         }
     }
 }
@@ -1472,6 +1497,42 @@ mod tests {
         let (film, plain) = (pretrained(true), pretrained(false));
         // Measured: 0.0015 vs 0.064 (both start at 0.49).
         assert!(film < 0.2 * plain, "FiLM {film} vs plain {plain}");
+    }
+
+    #[test]
+    fn the_destination_read_out_trains_only_when_weighted() {
+        let _serial = crate::serial_test();
+        // The synthetic destination is the corner the instruction names (`synthetic_episodes`),
+        // learnable through FiLM as the target is. Its head exists and its loss falls when the
+        // weight is on; with the weight off there is no head and pre-training's key is unchanged.
+        let (mut cfg, eps) = tiny_run(1);
+        cfg.spec.encoder_film = true;
+        cfg.encoder_pretrain_steps = 60;
+        cfg.encoder_pretrain_frames = 32;
+        cfg.loss_weights.frame_dest_aux = 1.0;
+        let key = PretrainKey::new(&cfg, "d", &eps);
+        let mut tr = Trainer::new(cfg.clone(), &eps);
+        let aux = tr.net().aux.as_ref().unwrap();
+        assert!(aux.frame_dest.is_some() && aux.frame_target.is_none());
+        let mut losses = Vec::new();
+        tr.pretrain_encoder(&eps, |_, l| losses.push(l));
+        let (first, last) = (mean(&losses[..5]), mean(&losses[50..]));
+        assert!(last < 0.3 * first, "destination read-out {first} → {last}");
+        cfg.loss_weights.frame_dest_aux = 0.0;
+        cfg.loss_weights.frame_target_aux = 1.0;
+        let off = PretrainKey::new(&cfg, "d", &eps);
+        assert_ne!(key, off);
+        let json = serde_json::to_value(&off).unwrap();
+        assert!(json.get("dest_read_out").is_none(), "{json}");
+        assert!(
+            Trainer::new(cfg, &eps)
+                .net()
+                .aux
+                .as_ref()
+                .unwrap()
+                .frame_dest
+                .is_none()
+        );
     }
 
     #[test]

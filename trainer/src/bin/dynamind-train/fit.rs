@@ -156,6 +156,11 @@ pub struct FitArgs {
     /// --encoder-film, where the embedding can know which block is named).
     #[arg(long)]
     frame_target_aux_weight: Option<f32>,
+    /// Weight of the auxiliary frame destination loss: a training-only linear read-out of each
+    /// frame embedding must give the image position of the region the block goes to (the bin or
+    /// a zone; 0 = off, the default; meant for --encoder-film, like the frame target).
+    #[arg(long)]
+    frame_dest_aux_weight: Option<f32>,
     /// Factor on the gradient the policy losses send into the image encoder (1 = end to end, the
     /// default; 0 = the encoder learns only from the blocks/joints read-outs).
     #[arg(long)]
@@ -294,6 +299,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.frame_target_aux_weight {
         cfg.loss_weights.frame_target_aux = x;
+    }
+    if let Some(x) = a.frame_dest_aux_weight {
+        cfg.loss_weights.frame_dest_aux = x;
     }
     if let Some(x) = a.encoder_grad_scale {
         cfg.encoder_grad_scale = x;
