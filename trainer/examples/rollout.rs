@@ -7,7 +7,10 @@
 //! summary gives, per tick range and for succeeded / failed episodes, the mean length of the
 //! policy's and the expert's joint step, their cosine, and the share of ticks the policy all but
 //! stands still (step < 0.005 rad) where the expert would move. The last line counts how far
-//! the episodes got: within `REACH_RADIUS_M` of the first subtask's block, carrying it, success.
+//! the episodes got: within `REACH_RADIUS_M` of the first subtask's block, carrying it, success;
+//! for pick-and-place, where the block was first let go relative to its destination region
+//! (inside, outside by how far and in which direction, or never) and at which tick, against the
+//! expert's own demonstration of the same world.
 //!
 //! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
 
@@ -16,7 +19,7 @@ use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
 use dynamind_sim::expert::Expert;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
-use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
+use dynamind_sim::tasks::{HELD_OUT_FROM, SubtaskKind, Task, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::files::{load_model, read_spec};
 use dynamind_trainer::infer::Stepper;
@@ -39,6 +42,11 @@ fn main() -> anyhow::Result<()> {
     let mut acc = [[(0usize, 0f64, 0f64, 0f64, 0usize, 0usize); RANGES.len()]; 2];
     // Episodes that came within reach of the first subtask's block, carried it, succeeded.
     let (mut got_near, mut got_carried, mut got_success) = (0usize, 0usize, 0usize);
+    // Of the carried episodes: first let go inside / outside the destination, never let go; the
+    // outside ones' mean miss (m past the region's edge) and mean offset from its centre.
+    let (mut inside, mut outside, mut held) = (0usize, 0usize, 0usize);
+    let (mut miss_sum, mut off_sum) = (0f32, [0f32; 2]);
+    let (mut release_ticks, mut expert_release_ticks) = (Vec::new(), Vec::new());
     for i in 0..n as u64 {
         let s = derive_seed(1000, 1000 * fi + i);
         let mut rng = SimRng::new(s);
@@ -64,6 +72,12 @@ fn main() -> anyhow::Result<()> {
         // block" (instruction grounding) from "went to no block" (localisation, control).
         let (mut min_target, mut min_other) = (f32::MAX, f32::MAX);
         let (mut near, mut carried) = (false, false);
+        let mut released: Option<(usize, [f32; 2])> = None;
+        let destination = |w: &dynamind_sim::world::World| match task.subtasks[0].kind {
+            SubtaskKind::PickPlaceBin => Some(w.bin()),
+            SubtaskKind::PickPlaceZone(z) => Some(w.zone(z)),
+            _ => None,
+        };
         println!("== episode {i}: {}", task.instruction(p));
         while !env.done() {
             env.observe(&mut img);
@@ -84,6 +98,7 @@ fn main() -> anyhow::Result<()> {
                 near |= dist < dynamind_sim::world::REACH_RADIUS_M;
                 carried |= w.carried() == Some(bi);
             }
+            note_release(w, carried, &mut released, env.steps());
             for (j, o) in w.blocks().iter().enumerate() {
                 if j != bi {
                     let d = ((ee[0] - o.pos[0]).powi(2) + (ee[1] - o.pos[1]).powi(2)).sqrt();
@@ -122,10 +137,33 @@ fn main() -> anyhow::Result<()> {
             }
             env.step(&rec.command)?;
         }
+        // The tick that let go may be the one that ended the episode (success).
+        note_release(env.world(), carried, &mut released, env.steps());
         let ok = usize::from(env.success());
         got_near += usize::from(near);
         got_carried += usize::from(carried);
         got_success += ok;
+        if let (true, Some(region)) = (carried, destination(env.world())) {
+            match released {
+                None => held += 1,
+                Some((tick, pos)) => {
+                    release_ticks.push(tick);
+                    if let Some(t) = expert_release_tick(&cfg, &task, s) {
+                        expert_release_ticks.push(t);
+                    }
+                    let off = [pos[0] - region.center[0], pos[1] - region.center[1]];
+                    let miss = off[0].abs().max(off[1].abs()) - region.half_m;
+                    if region.contains(pos) {
+                        inside += 1;
+                    } else {
+                        outside += 1;
+                        miss_sum += miss;
+                        off_sum = [off_sum[0] + off[0], off_sum[1] + off[1]];
+                    }
+                    println!("let go at tick {tick}: {miss:+.3} m from the destination's edge");
+                }
+            }
+        }
         for (t, pn, en, cos) in ticks {
             let r = RANGES.iter().rposition(|&r0| t >= r0).unwrap();
             let a = &mut acc[ok][r];
@@ -167,5 +205,55 @@ fn main() -> anyhow::Result<()> {
         "phases: {n} episodes; within {} m of the first block {got_near}, carried it {got_carried}, succeeded {got_success}",
         dynamind_sim::world::REACH_RADIUS_M
     );
+    if got_carried > 0 && inside + outside + held > 0 {
+        let o = outside.max(1) as f32;
+        let mean = |v: &[usize]| v.iter().sum::<usize>() as f32 / v.len().max(1) as f32;
+        println!(
+            "placing: of {} carried, let go inside {inside}, outside {outside} (mean {:.3} m past the edge, \
+             mean offset from the centre [{:+.3}, {:+.3}] m), never {held}; first let go at tick {:.1} \
+             on average (the expert on the same worlds: {:.1})",
+            inside + outside + held,
+            miss_sum / o,
+            off_sum[0] / o,
+            off_sum[1] / o,
+            mean(&release_ticks),
+            mean(&expert_release_ticks),
+        );
+    }
     Ok(())
+}
+
+/// Record the first tick (and the block's position) at which the first subtask's block, once
+/// carried, is no longer held.
+fn note_release(
+    w: &dynamind_sim::world::World,
+    carried: bool,
+    released: &mut Option<(usize, [f32; 2])>,
+    tick: usize,
+) {
+    let bi = w.target_block(0).unwrap_or(0);
+    if carried && released.is_none() && w.carried() != Some(bi) {
+        *released = Some((tick, w.blocks()[bi].pos));
+    }
+}
+
+/// The tick at which the scripted expert first lets go of the block it carried, on world `seed`.
+fn expert_release_tick(
+    cfg: &dynamind_firmware_config::DeviceConfig,
+    task: &Task,
+    seed: u64,
+) -> Option<usize> {
+    let mut env = Env::new(cfg, task, seed, Camera::new(64, 64));
+    let mut expert = Expert::new(task, derive_seed(seed, 3));
+    let mut carried = false;
+    while !env.done() {
+        let cmd = expert.act(env.world());
+        env.step(&cmd).ok()?;
+        let now = env.world().carried().is_some();
+        if carried && !now {
+            return Some(env.steps());
+        }
+        carried |= now;
+    }
+    None
 }
