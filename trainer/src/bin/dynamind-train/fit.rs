@@ -272,10 +272,6 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
             ReduceArg::CosineOfMean => SeqReduce::CosineOfMean,
         };
     }
-    if a.config.is_none() {
-        cfg.hybrid.decay_steps = a.steps / 2;
-        cfg.warmup_steps = 50.min(a.steps / 10);
-    }
     if let Some(p) = a.action_dropout {
         cfg.action_dropout = p;
     }
@@ -594,4 +590,36 @@ fn write_golden_file(out: &Path, cfg: &TrainConfig, episodes: &[Episode]) -> any
     }
     write_golden(&out.join(GOLDEN_FILE), &cfg.spec, &golden)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Fit {
+        #[command(flatten)]
+        a: FitArgs,
+    }
+
+    fn config(args: &[&str]) -> TrainConfig {
+        let base = ["fit", "--data", "d", "--out", "r"];
+        build_config(&Fit::parse_from(base.iter().chain(args)).a).unwrap()
+    }
+
+    #[test]
+    fn without_a_config_file_fit_trains_the_recipe_exactly() {
+        // fit used to override the recipe's hybrid decay (steps / 5) with steps / 2 when no
+        // --config was given, so what it trained was not `TrainConfig::recipe`.
+        assert_eq!(config(&[]), TrainConfig::recipe(2500, 0));
+        assert_eq!(
+            config(&["--steps", "700", "--seed", "3"]),
+            TrainConfig::recipe(700, 3)
+        );
+        // A flag still overrides its field, and only that field.
+        let mut want = TrainConfig::recipe(2500, 0);
+        want.hybrid.decay_steps = 900;
+        assert_eq!(config(&["--hybrid-decay-steps", "900"]), want);
+    }
 }
