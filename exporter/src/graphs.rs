@@ -22,15 +22,44 @@ pub struct Built {
     pub quantisation: Vec<QuantParam>,
 }
 
-/// Per-conv-layer activation maxima measured on calibration frames (the ranges of
-/// `reference::ConvRanges`, each the largest over all frames).
+/// Per-channel activation maxima of each conv layer, measured on calibration frames (the ranges
+/// of `reference::ConvRanges`, each the largest over all frames).
 #[derive(Debug, Clone, Default)]
 pub struct Calibration {
-    /// One value per conv layer: the conv's output after its ReLU, or its largest magnitude where
-    /// no ReLU follows it directly (FiLM, or a spatial-softmax head's last layer).
-    pub conv_max: Vec<f32>,
-    /// With FiLM, one value per conv layer after FiLM and the ReLU; empty without FiLM.
-    pub film_max: Vec<f32>,
+    /// Per conv layer, one value per channel: the conv's output after its ReLU, or its largest
+    /// magnitude where no ReLU follows it directly (FiLM, or a spatial-softmax head's last layer).
+    pub conv_max: Vec<Vec<f32>>,
+    /// With FiLM, per conv layer and channel, the output after FiLM and the ReLU; empty without
+    /// FiLM.
+    pub film_max: Vec<Vec<f32>>,
+}
+
+impl Calibration {
+    /// The largest of each layer's channel maxima in `ranges` (`conv_max` or `film_max`).
+    pub fn layer_maxima(ranges: &[Vec<f32>]) -> Vec<f32> {
+        ranges
+            .iter()
+            .map(|l| l.iter().cloned().fold(0.0, f32::max))
+            .collect()
+    }
+
+    /// Layer `i`'s largest value in `ranges`, at least `1e-6`; one where calibration has no entry.
+    fn layer(ranges: &[Vec<f32>], i: usize) -> f32 {
+        Self::layer_maxima(ranges)
+            .get(i)
+            .copied()
+            .unwrap_or(1.0)
+            .max(1e-6)
+    }
+
+    /// Layer `i`'s channel maxima in `ranges`, each at least `1e-6` (a dead channel gets a
+    /// tiny scale, not a zero one); ones where calibration has no entry.
+    fn channels(ranges: &[Vec<f32>], i: usize, c: usize) -> Vec<f32> {
+        match ranges.get(i) {
+            Some(l) if l.len() == c => l.iter().map(|m| m.max(1e-6)).collect(),
+            _ => vec![1.0; c],
+        }
+    }
 }
 
 /// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
@@ -443,15 +472,29 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 let bs = &w.get(&format!("encoder.convs.{i}.bias")).data;
                 let per = c_in * CONV_KERNEL * CONV_KERNEL;
                 let (wq, w_scales) = quant::per_row_u8(wt, co, per);
-                let y_max = cal.conv_max.get(i).copied().unwrap_or(1.0).max(1e-6);
                 // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
                 // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
                 // symmetric around 128 instead.
                 let signed = instruction.is_some() || (keypoints && i == last);
-                let (y_scale, y_zp) = if signed {
-                    (y_max / 127.0, 128u8)
+                let y_zp = if signed { 128u8 } else { 0u8 };
+                let levels = if signed { 127.0 } else { 255.0 };
+                // Before FiLM each channel gets its own output scale: FiLM's γ scales each
+                // channel again, so under one shared scale a channel with a small range keeps
+                // only a few of its steps. QLinearConv takes one y_scale, so the channel scales
+                // divide the weight scales it is given and its y_scale is 1; the DequantizeLinear
+                // before FiLM multiplies them back. Without FiLM, one scale per layer.
+                let per_channel = instruction.is_some();
+                let (y_scales, op_w_scales, op_y_scale): (Vec<f32>, Vec<f32>, f32) = if per_channel
+                {
+                    let ys: Vec<f32> = Calibration::channels(&cal.conv_max, i, co)
+                        .iter()
+                        .map(|m| m / levels)
+                        .collect();
+                    let ws = w_scales.iter().zip(&ys).map(|(w, y)| w / y).collect();
+                    (ys, ws, 1.0)
                 } else {
-                    (y_max / 255.0, 0u8)
+                    let y = Calibration::layer(&cal.conv_max, i) / levels;
+                    (vec![y], w_scales.clone(), y)
                 };
                 let bias_q: Vec<i32> = (0..co)
                     .map(|o| {
@@ -471,9 +514,9 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 });
                 g.q.push(QuantParam {
                     tensor: format!("encoder.convs.{i}.output"),
-                    scale: vec![y_scale],
-                    zero_point: vec![i32::from(y_zp)],
-                    axis: None,
+                    zero_point: vec![i32::from(y_zp); y_scales.len()],
+                    axis: per_channel.then_some(1),
+                    scale: y_scales.clone(),
                 });
                 let wn = g.b.weight_u8(&wname, &[co, c_in, 4, 4], wq);
                 g.b.parameters += co as u64; // the bias, stored as i32
@@ -481,9 +524,9 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     g.b.const_i32(&format!("encoder.convs.{i}.bias_quantized"), &[co], &bias_q);
                 let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
                 let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
-                let ws = g.b.const_f32("w_scale", &[co], &w_scales);
+                let ws = g.b.const_f32("w_scale", &[co], &op_w_scales);
                 let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
-                let ys = g.b.const_f32("y_scale", &[], &[y_scale]);
+                let ys = g.b.const_f32("y_scale", &[], &[op_y_scale]);
                 let yz = g.b.const_u8("y_zp", &[], &[y_zp]);
                 x = g.b.op(
                     "QLinearConv",
@@ -494,22 +537,23 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                         ("strides", Attr::Ints(vec![i64::from(st); 2])),
                     ],
                 );
-                x_scale = y_scale;
+                x_scale = op_y_scale;
                 x_zp = y_zp;
                 c_in = co;
                 if let Some(q) = &instruction {
                     // FiLM in f32 between the int8 convs (its γ, β depend on the input q), then
                     // the ReLU and back to u8 with zero point 0 for the next QLinearConv.
-                    let xs = g.b.const_f32("x_scale", &[], &[x_scale]);
+                    let xs = g.b.const_f32("x_scale", &[], &[1.0]);
                     let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
                     let xf = g.b.op("DequantizeLinear", &[&x, &xs, &xz], vec![]);
+                    let cs = g.b.const_f32("channel_scale", &[1, co, 1, 1], &y_scales);
+                    let xf = g.b.op("Mul", &[&xf, &cs], vec![]);
                     let xf = g.film(&xf, q, i, co);
                     if keypoints && i == last {
                         kp_logits = Some(xf);
                     } else {
                         let xf = g.b.op("Relu", &[&xf], vec![]);
-                        let f_max = cal.film_max.get(i).copied().unwrap_or(1.0).max(1e-6);
-                        let f_scale = f_max / 255.0;
+                        let f_scale = Calibration::layer(&cal.film_max, i) / 255.0;
                         g.q.push(QuantParam {
                             tensor: format!("encoder.films.{i}.output"),
                             scale: vec![f_scale],

@@ -26,8 +26,8 @@
 //!
 //! | layer | int8 form | why |
 //! |---|---|---|
-//! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
-//! | FiLM (`spec.encoder_film`) | each `QLinearConv` outputs u8 around 128 (signed, calibrated range), then `DequantizeLinear` → `x·(1+γ)+β` in f32 → ReLU → `QuantizeLinear` (u8, zero point 0, calibrated after FiLM with each frame's instruction) into the next conv; γ, β = `q·W + b` in f32 compute, `W` stored in u8 (weight-only: `DequantizeLinear` of a constant, which tract folds at load) | γ and β depend on the graph input `q`, so they cannot fold into the conv's static scales; the f32 pass is elementwise over one feature map |
+//! | conv stack | `QLinearConv` chain, u8 activations (static scales calibrated on data-set frames — [`CALIBRATION_FRAMES`] spread evenly over each of the first [`CALIBRATION_EPISODES`] episodes —, zero point 0 so saturation is the ReLU), u8 weights per output channel around 128 | int8 kernels; the u8 image is itself the first quantised input |
+//! | FiLM (`spec.encoder_film`) | each `QLinearConv` outputs u8 around 128 (signed) with one calibrated scale per channel (the channel scales divide the weight scales the op is given, its `y_scale` is 1), then `DequantizeLinear` and a per-channel `Mul` → `x·(1+γ)+β` in f32 → ReLU → `QuantizeLinear` (u8, zero point 0, calibrated after FiLM with each frame's instruction) into the next conv; γ, β = `q·W + b` in f32 compute, `W` stored in u8 (weight-only: `DequantizeLinear` of a constant, which tract folds at load) | γ and β depend on the graph input `q`, so they cannot fold into the conv's static scales; the f32 pass is elementwise over one feature map. Per-channel scales before FiLM (FiLM re-scales each channel, so a shared scale starves the small ones), with calibration frames spread over each episode (before: each episode's first frame): on `runs/demo` (e49) the frame graph's max embedding error 0.146 → 0.088 and the runtime's end-to-end max action error 0.439 → 0.320 (gripper logit; joints 0.125 → 0.092 rad). Per-channel scales after FiLM too (folded into the next conv's weights) were worse end to end, so that one stays per layer |
 //! | encoder fc | `MatMulInteger` on the last conv's u8 output (static scale), per-column u8 weights | no requantisation step at all |
 //! | attention q/k/v/o + cross v/o, feed-forward, reasoner instr_proj + head | `DynamicQuantizeLinear` (u8, per tensor, per run) + `MatMulInteger`, per-column u8 weights around 128 | int8 kernels, no calibration needed for transformer activations; these are most of the transformer weights, so the ≥ 3× size target needs them |
 //! | actor goal/frame projections | f32 compute, u8 weights (weight-only) | in int8 compute alone they gave 6.7e-2 of the trained demo's action error (their per-tensor activation scale is set by outlier features); f32 compute drops the act error 6.5e-2 → 1.6e-2 |
@@ -135,7 +135,10 @@ use std::path::{Path, PathBuf};
 /// The fp32 parity gate: max abs error vs golden on every output.
 pub const FP32_MAX_ABS_ERROR: f32 = 1e-4;
 /// Frames sampled from a calibration data set.
-pub const CALIBRATION_FRAMES: usize = 64;
+pub const CALIBRATION_FRAMES: usize = 256;
+/// Episodes they are sampled from (the data set's first ones; each gives frames spread evenly over
+/// its length, so the arm is seen moving, grasping and placing, not only at its start pose).
+pub const CALIBRATION_EPISODES: usize = 64;
 
 /// Where int8 activation scales are calibrated from.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -311,9 +314,10 @@ fn calibration_frames(
             if files.is_empty() {
                 return Err(err("index.json lists no episodes".into()));
             }
-            let per_file = CALIBRATION_FRAMES.div_ceil(files.len()).max(1);
+            let episodes = files.len().min(CALIBRATION_EPISODES);
+            let per_file = CALIBRATION_FRAMES.div_ceil(episodes);
             let mut frames = Vec::new();
-            for f in files.iter().take(CALIBRATION_FRAMES) {
+            for f in files.iter().take(episodes) {
                 if f.contains('/') || f.contains("..") {
                     return Err(err(format!(
                         "index.json: episode file {f:?} must be a plain name"
@@ -355,8 +359,8 @@ fn calibration_frames(
                     )));
                 }
                 let t = shape[0];
-                let step = (t / per_file).max(1);
-                for i in (0..t).step_by(step).take(per_file) {
+                let n = per_file.min(t);
+                for i in (0..n).map(|k| k * t / n) {
                     frames.push(CalibrationFrame {
                         image: v.data()[i * 3 * h * w..(i + 1) * 3 * h * w].to_vec(),
                         instruction: instruction.clone(),
@@ -374,19 +378,32 @@ fn calibration_frames(
 fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[CalibrationFrame]) -> Calibration {
     let r = reference::Reference::new(spec, w);
     let layers = spec.conv_channels.len();
+    let per_channel: Vec<Vec<f32>> = spec
+        .conv_channels
+        .iter()
+        .map(|&c| vec![0f32; usize::from(c)])
+        .collect();
     let mut cal = Calibration {
-        conv_max: vec![0f32; layers],
-        film_max: vec![0f32; if spec.encoder_film { layers } else { 0 }],
+        conv_max: per_channel.clone(),
+        film_max: if spec.encoder_film {
+            per_channel
+        } else {
+            Vec::new()
+        },
+    };
+    let widen = |acc: &mut Vec<Vec<f32>>, frame: Vec<Vec<f32>>| {
+        for (layer, seen) in acc.iter_mut().zip(frame) {
+            for (a, b) in layer.iter_mut().zip(seen) {
+                *a = a.max(b);
+            }
+        }
     };
     for f in frames {
         let (_, _, m) = r.frame_trace(&f.image, &f.instruction);
-        for (a, b) in cal.conv_max.iter_mut().zip(m.conv) {
-            *a = a.max(b);
-        }
-        for (a, b) in cal.film_max.iter_mut().zip(m.film) {
-            *a = a.max(b);
-        }
+        widen(&mut cal.conv_max, m.conv);
+        widen(&mut cal.film_max, m.film);
     }
+    debug_assert_eq!(cal.conv_max.len(), layers);
     cal
 }
 
@@ -428,9 +445,12 @@ pub fn export(run_dir: &Path, out_dir: &Path, opts: &ExportOptions) -> Result<Re
             &format!(
                 "calibration: {} frames, conv activation maxima {:?}{}",
                 frames.len(),
-                cal.conv_max,
+                Calibration::layer_maxima(&cal.conv_max),
                 if spec.encoder_film {
-                    format!(", after FiLM {:?}", cal.film_max)
+                    format!(
+                        ", after FiLM {:?}",
+                        Calibration::layer_maxima(&cal.film_max)
+                    )
                 } else {
                     String::new()
                 }

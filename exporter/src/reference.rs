@@ -10,15 +10,16 @@ use dynamind_firmware_config::model::{
 /// LayerNorm epsilon (CONTRACTS.md §2).
 pub const LN_EPS: f32 = 1e-5;
 
-/// Activation ranges of one frame's conv stack, one value per layer (for int8 calibration).
+/// Activation ranges of one frame's conv stack, one value per channel of each layer (for int8
+/// calibration).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ConvRanges {
     /// Each conv's own output: its largest value after the ReLU; without a ReLU after it (FiLM
     /// comes first, or a spatial-softmax head's last layer) its largest magnitude.
-    pub conv: Vec<f32>,
+    pub conv: Vec<Vec<f32>>,
     /// With FiLM: the largest value after FiLM and the ReLU (the largest magnitude for a
     /// spatial-softmax head's last layer); empty without FiLM.
-    pub film: Vec<f32>,
+    pub film: Vec<Vec<f32>>,
 }
 
 /// The reference model: a spec plus checked weights.
@@ -187,7 +188,17 @@ impl<'a> Reference<'a> {
         let pad = CONV_PADDING as isize;
         let layers = self.spec.conv_channels.len();
         let keypoints = self.spec.encoder_head == EncoderHead::SpatialSoftmax;
-        let abs_max = |y: &[f32]| y.iter().fold(0.0, |m: f32, v| m.max(v.abs()));
+        // Per channel: the largest magnitude, or the largest value (after a ReLU).
+        let abs_max = |y: &[f32], plane: usize| -> Vec<f32> {
+            y.chunks_exact(plane)
+                .map(|p| p.iter().fold(0.0, |m: f32, v| m.max(v.abs())))
+                .collect()
+        };
+        let max = |y: &[f32], plane: usize| -> Vec<f32> {
+            y.chunks_exact(plane)
+                .map(|p| p.iter().cloned().fold(0.0, f32::max))
+                .collect()
+        };
         for (i, (&co, &s)) in self
             .spec
             .conv_channels
@@ -230,7 +241,7 @@ impl<'a> Reference<'a> {
             let relu = !(keypoints && i + 1 == layers);
             if self.spec.encoder_film {
                 // The conv output itself is signed here; FiLM, then the ReLU.
-                ranges.conv.push(abs_max(&y));
+                ranges.conv.push(abs_max(&y, ho * wo));
                 let gb = self.lin(instruction, 1, &format!("encoder.films.{i}"));
                 for (o, plane) in y.chunks_exact_mut(ho * wo).enumerate() {
                     let (g, b) = (1.0 + gb[o], gb[co + o]);
@@ -241,9 +252,9 @@ impl<'a> Reference<'a> {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));
             }
             let m = if relu {
-                y.iter().cloned().fold(0.0, f32::max)
+                max(&y, ho * wo)
             } else {
-                abs_max(&y)
+                abs_max(&y, ho * wo)
             };
             if self.spec.encoder_film {
                 ranges.film.push(m);

@@ -264,6 +264,20 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
             Some(0),
             "u8 after FiLM and ReLU"
         );
+        // Before FiLM every channel has its own calibrated scale (channel axis 1).
+        for (i, &c) in spec.conv_channels.iter().enumerate() {
+            let conv = quant
+                .iter()
+                .find(|q| q.tensor == format!("encoder.convs.{i}.output"))
+                .unwrap();
+            assert_eq!(conv.axis, Some(1), "{head:?} conv {i}");
+            assert_eq!(conv.scale.len(), usize::from(c), "{head:?} conv {i}");
+            assert!(
+                conv.scale.iter().any(|s| *s != conv.scale[0]),
+                "{head:?} conv {i}: {:?}",
+                conv.scale
+            );
+        }
         let last = spec.conv_channels.len() - 1;
         let after_last = zp(&format!("encoder.films.{last}.output"));
         match head {
@@ -636,24 +650,78 @@ fn write_dataset(dir: &Path, h: usize, w: usize, t: usize) {
 
 /// [`write_dataset`] with the episode's `instruction` metadata.
 fn write_dataset_with(dir: &Path, h: usize, w: usize, t: usize, instruction: Option<&str>) {
+    write_episodes(dir, (h, w, t), 1, instruction, |_, i| (i * 37 % 251) as u8);
+}
+
+/// A data set of `episodes` episodes of `t` frames each; `pixel(frame, i)` gives byte `i` of a
+/// frame (`frame` counts from 0 within its episode).
+fn write_episodes(
+    dir: &Path,
+    (h, w, t): (usize, usize, usize),
+    episodes: usize,
+    instruction: Option<&str>,
+    pixel: impl Fn(usize, usize) -> u8,
+) {
     std::fs::create_dir_all(dir).unwrap();
+    let file = |e: usize| format!("ep_{e:05}.safetensors");
+    let list: Vec<_> = (0..episodes)
+        .map(|e| serde_json::json!({ "file": file(e), "steps": t }))
+        .collect();
     let index = serde_json::json!({
         "format": 1, "image_height": h, "image_width": w, "joints": 3, "action_dim": 4,
-        "episodes": [{ "file": "ep_00000.safetensors", "steps": t }]
+        "episodes": list
     });
     std::fs::write(dir.join("index.json"), index.to_string()).unwrap();
-    let frames: Vec<u8> = (0..t * 3 * h * w).map(|i| (i * 37 % 251) as u8).collect();
-    write_safetensors(
-        &dir.join("ep_00000.safetensors"),
-        &[(
-            "frames".into(),
-            safetensors::Dtype::U8,
-            vec![t, 3, h, w],
-            frames,
-        )],
-        instruction.map(|i| [("instruction".to_string(), i.to_string())].into()),
-    )
+    let per = 3 * h * w;
+    let frames: Vec<u8> = (0..t * per).map(|i| pixel(i / per, i)).collect();
+    for e in 0..episodes {
+        write_safetensors(
+            &dir.join(file(e)),
+            &[(
+                "frames".into(),
+                safetensors::Dtype::U8,
+                vec![t, 3, h, w],
+                frames.clone(),
+            )],
+            instruction.map(|i| [("instruction".to_string(), i.to_string())].into()),
+        )
+        .unwrap();
+    }
+}
+
+/// Calibration on a data set of many episodes takes frames from all along each one: here every
+/// episode starts on a flat grey frame (only the biases reach the convs) and moves on to a
+/// textured scene, and the calibrated range must be the texture's. Sampling only each episode's
+/// first frame (as the exporter once did beyond 64 episodes) calibrates the grey: the int8 graph
+/// then saturates on the golden frames and fails its gate, as it does here on a grey-only set.
+#[test]
+fn int8_calibration_sees_frames_from_the_whole_of_each_episode() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = run_dir(tmp.path(), &tiny_spec(), 8);
+    let export_on = |name: &str, pixel: &dyn Fn(usize, usize) -> u8| {
+        let data = tmp.path().join(name);
+        write_episodes(&data, (32, 32, 6), 80, None, pixel);
+        let o = ExportOptions {
+            calibration: Some(CalibrationSource::Dataset(data)),
+            ..opts(Precision::Int8)
+        };
+        export(&run, &tmp.path().join(format!("b8-{name}")), &o)
+    };
+    let r = export_on("moving", &|f, i| {
+        if f == 0 { 128 } else { (i * 37 % 251) as u8 }
+    })
     .unwrap();
+    let conv0 = r.manifest.graphs[0]
+        .quantisation
+        .iter()
+        .find(|q| q.tensor == "encoder.convs.0.output")
+        .unwrap();
+    assert!(conv0.scale[0] > 0.0 && conv0.scale[0].is_finite());
+    let e = export_on("grey", &|_, _| 128).unwrap_err();
+    assert!(
+        matches!(e, ExportError::Parity { graph, .. } if graph == "frame"),
+        "{e}"
+    );
 }
 
 #[test]
