@@ -19,7 +19,7 @@ use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
 use dynamind_sim::expert::Expert;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
-use dynamind_sim::tasks::{HELD_OUT_FROM, SubtaskKind, Task, TaskFamily};
+use dynamind_sim::tasks::{HELD_OUT_FROM, SubtaskKind, Task, TaskFamily, Zone};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::files::{load_model, read_spec};
 use dynamind_trainer::infer::Stepper;
@@ -47,6 +47,11 @@ fn main() -> anyhow::Result<()> {
     let (mut inside, mut outside, mut held) = (0usize, 0usize, 0usize);
     let (mut miss_sum, mut off_sum) = (0f32, [0f32; 2]);
     let (mut release_ticks, mut expert_release_ticks) = (Vec::new(), Vec::new());
+    // Of the never-let-go ones: where the end effector is when the episode ends (over the
+    // destination, over another region, elsewhere), its mean distance past the destination's
+    // edge, and the mean gripper output over the last ticks (> 0 closes).
+    let mut held_over = [0usize; 3];
+    let (mut held_miss_sum, mut held_grip_sum) = (0f32, 0f32);
     for i in 0..n as u64 {
         let s = derive_seed(1000, 1000 * fi + i);
         let mut rng = SimRng::new(s);
@@ -73,6 +78,7 @@ fn main() -> anyhow::Result<()> {
         let (mut min_target, mut min_other) = (f32::MAX, f32::MAX);
         let (mut near, mut carried) = (false, false);
         let mut released: Option<(usize, [f32; 2])> = None;
+        let mut grips: Vec<f32> = Vec::new();
         let destination = |w: &dynamind_sim::world::World| match task.subtasks[0].kind {
             SubtaskKind::PickPlaceBin => Some(w.bin()),
             SubtaskKind::PickPlaceZone(z) => Some(w.zone(z)),
@@ -85,6 +91,7 @@ fn main() -> anyhow::Result<()> {
             if e0.is_empty() {
                 e0 = rec.embedding.clone();
             }
+            grips.push(rec.action[3]);
             let dot = |u: &[f32], v: &[f32]| u.iter().zip(v).map(|(x, y)| x * y).sum::<f32>();
             let nrm = |v: &[f32]| dot(v, v).sqrt();
             let cos0 = dot(&e0, &rec.embedding) / (nrm(&e0) * nrm(&rec.embedding));
@@ -145,7 +152,37 @@ fn main() -> anyhow::Result<()> {
         got_success += ok;
         if let (true, Some(region)) = (carried, destination(env.world())) {
             match released {
-                None => held += 1,
+                None => {
+                    held += 1;
+                    let w = env.world();
+                    let ee = w.end_effector();
+                    let p = [ee[0], ee[1]];
+                    let others = Zone::ALL
+                        .iter()
+                        .map(|&z| w.zone(z))
+                        .chain([w.bin()])
+                        .filter(|r| *r != region);
+                    let over = if region.contains(p) {
+                        0
+                    } else if others.clone().any(|r| r.contains(p)) {
+                        1
+                    } else {
+                        2
+                    };
+                    held_over[over] += 1;
+                    let miss = (p[0] - region.center[0])
+                        .abs()
+                        .max((p[1] - region.center[1]).abs())
+                        - region.half_m;
+                    held_miss_sum += miss;
+                    let tail = &grips[grips.len().saturating_sub(10)..];
+                    let grip = tail.iter().sum::<f32>() / tail.len().max(1) as f32;
+                    held_grip_sum += grip;
+                    println!(
+                        "never let go: ends {miss:+.3} m from the destination's edge, {}, gripper {grip:+.2} over the last ticks",
+                        ["over it", "over another region", "over no region"][over]
+                    );
+                }
                 Some((tick, pos)) => {
                     release_ticks.push(tick);
                     if let Some(t) = expert_release_tick(&cfg, &task, s) {
@@ -218,6 +255,18 @@ fn main() -> anyhow::Result<()> {
             off_sum[1] / o,
             mean(&release_ticks),
             mean(&expert_release_ticks),
+        );
+    }
+    if held > 0 {
+        let h = held as f32;
+        println!(
+            "held: of {held} never let go, the episode ends over the destination {}, over another region {}, \
+             over none {}; mean {:+.3} m from the destination's edge, gripper output {:+.2} over the last 10 ticks",
+            held_over[0],
+            held_over[1],
+            held_over[2],
+            held_miss_sum / h,
+            held_grip_sum / h,
         );
     }
     Ok(())
