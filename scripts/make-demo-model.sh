@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
 # Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
-# (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps, then the policy)
+# (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps with the frame
+# read-outs, the destination one included, then the policy)
 # on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
 # run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with the
-# sha256 in runtime/bundles/SOURCE. (Checked 2026-12-18 through pre-training step 700, whose loss
-# log matched runs/demo's to every printed digit; the whole run was not repeated.)
+# sha256 in runtime/bundles/SOURCE. (Checked 2026-12-18 on the previous runs/demo, e49, through
+# pre-training step 700, whose loss log matched to every printed digit; the whole run was not
+# repeated. The current runs/demo, e53, loaded its pre-training from an earlier run of the same
+# pre-training configuration and seed (`fit --pretrained-from`); pre-training draws from its own
+# seeded stream, so the inline path here should give the same bytes, not checked end to end.)
 #
 #   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]      (default RUN_DIR runs/demo-repro;
 #                                                                 runs/demo is committed)

@@ -56,10 +56,13 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 
 /// The exporter gates each int8 graph on the golden *inputs* (max abs error ≤ 0.25 per output,
 /// gripper agreement ≥ 0.9). Run as an engine, each tick's int8 embeddings, dynamics and goal feed
-/// the next ticks, so the error compounds through the rings: measured: 0.372 rad max on a joint target
-/// with the first runs/demo model, 0.166 with the second, 0.439 with the current FiLM model (its
-/// int8 frame graph is the least exact: 0.146 max embedding error per graph), gripper 100 %.
-/// This test holds the gripper to the exporter's gate and the end-to-end joint error to twice the
+/// the next ticks, so the error compounds through the rings. The bound is on every action output,
+/// joint targets (rad) and the gripper logit alike; measured: 0.372 with the first runs/demo model,
+/// 0.166 with the second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125
+/// rad) and 0.581 with e53 before the exporter gave FiLM's conv outputs per-channel scales and
+/// spread its calibration frames; with them the current model (e53) measures 0.368 (the gripper
+/// logit; joints 0.068 rad), gripper agreement 100 %.
+/// This test holds the gripper to the exporter's gate and the end-to-end error to twice the
 /// per-graph gate; closed-loop success (dynamind demo vs dynamind-train eval) is the real criterion.
 #[test]
 fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {

@@ -221,7 +221,8 @@ impl TrainConfig {
     /// The default recipe, what `dynamind-train fit` trains without `--config`: the demo spec
     /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
     /// found it needs: 1800 steps of encoder pre-training on the frame read-outs (block
-    /// positions, measured joints, and the named block at weight 8), those read-outs kept on
+    /// positions, measured joints, and at weight 8 each the named block and the destination
+    /// region its first subtask brings it to), those read-outs kept on
     /// during policy training with a tenth of the policy's gradient into the encoder, the first
     /// window's ticks weighted 10 in the action loss, and the hybrid goal reaching the predicted
     /// dynamics after a fifth of the steps. `recipe(2500, 0)` is `runs/demo`'s configuration.
@@ -231,6 +232,7 @@ impl TrainConfig {
         c.loss_weights.blocks_aux = 1.0;
         c.loss_weights.joints_aux = 1.0;
         c.loss_weights.frame_target_aux = 8.0;
+        c.loss_weights.frame_dest_aux = 8.0;
         c.hybrid.decay_steps = steps / 5;
         c.encoder_grad_scale = 0.1;
         c.encoder_pretrain_steps = 1800;

@@ -140,25 +140,25 @@ pub struct FitArgs {
     #[arg(long)]
     saliency_weight: Option<f32>,
     /// Weight of the auxiliary target loss: a training-only linear read-out of the actor's state
-    /// must give the named block's image position (not in the paper; 0 = off, the default).
+    /// must give the named block's image position (not in the paper; 0 = off; the recipe: 1).
     #[arg(long)]
     target_aux_weight: Option<f32>,
     /// Weight of the auxiliary blocks loss: a training-only linear read-out of each frame
-    /// embedding must give every block's image position (0 = off, the default).
+    /// embedding must give every block's image position (0 = off; the recipe: 1).
     #[arg(long)]
     blocks_aux_weight: Option<f32>,
     /// Weight of the auxiliary joints loss: a training-only linear read-out of each frame
-    /// embedding must give the arm's measured joint positions (0 = off, the default).
+    /// embedding must give the arm's measured joint positions (0 = off; the recipe: 1).
     #[arg(long)]
     joints_aux_weight: Option<f32>,
     /// Weight of the auxiliary frame target loss: a training-only linear read-out of each frame
-    /// embedding must give the named block's image position (0 = off, the default; meant for
+    /// embedding must give the named block's image position (0 = off; the recipe: 8; meant for
     /// --encoder-film, where the embedding can know which block is named).
     #[arg(long)]
     frame_target_aux_weight: Option<f32>,
     /// Weight of the auxiliary frame destination loss: a training-only linear read-out of each
     /// frame embedding must give the image position of the region the block goes to (the bin or
-    /// a zone; 0 = off, the default; meant for --encoder-film, like the frame target).
+    /// a zone; 0 = off; the recipe: 8; meant for --encoder-film, like the frame target).
     #[arg(long)]
     frame_dest_aux_weight: Option<f32>,
     /// Factor on the gradient the policy losses send into the image encoder (1 = end to end, the
