@@ -883,12 +883,17 @@ impl Trainer {
             .map_err(|x| e(&key_file, format!("line {}: {x}", x.line())))?;
         let ours = serde_json::to_value(key).expect("the key serialises");
         if let Some(field) = first_difference(&theirs, &ours) {
+            // A field left out of a key (the destination read-out at weight 0) is "absent".
+            let show = |k: &serde_json::Value| {
+                k.get(&field)
+                    .map_or_else(|| "absent".to_string(), ToString::to_string)
+            };
             return Err(e(
                 &key_file,
                 format!(
                     "`{field}` is {} there but {} here: that pre-training is not this run's",
-                    theirs.get(&field).unwrap_or(&serde_json::Value::Null),
-                    ours.get(&field).unwrap_or(&serde_json::Value::Null)
+                    show(&theirs),
+                    show(&ours)
                 ),
             ));
         }
@@ -1468,6 +1473,17 @@ mod tests {
         let msg = err.to_string();
         assert!(
             msg.contains(PRETRAINED_KEY_FILE) && msg.contains("`seed` is 7 there but 8 here"),
+            "{msg}"
+        );
+        // A field the saved key leaves out (the destination read-out at 0) is named as absent.
+        let mut dest = cfg.clone();
+        dest.loss_weights.frame_dest_aux = 8.0;
+        let msg = Trainer::new(dest.clone(), &eps)
+            .load_pretrained(dir.path(), &PretrainKey::new(&dest, "synthetic", &eps))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("`dest_read_out` is absent there but 8.0 here"),
             "{msg}"
         );
         let none = tempfile::tempdir().unwrap();
