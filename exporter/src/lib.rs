@@ -381,7 +381,6 @@ fn calibration_frames(
 
 fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[CalibrationFrame]) -> Calibration {
     let r = reference::Reference::new(spec, w);
-    let layers = spec.conv_channels.len();
     let per_channel: Vec<Vec<f32>> = spec
         .conv_channels
         .iter()
@@ -407,7 +406,6 @@ fn calibrate(spec: &ModelSpec, w: &weights::Weights, frames: &[CalibrationFrame]
         widen(&mut cal.conv_max, m.conv);
         widen(&mut cal.film_max, m.film);
     }
-    debug_assert_eq!(cal.conv_max.len(), layers);
     cal
 }
 

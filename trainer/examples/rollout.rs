@@ -157,14 +157,14 @@ fn main() -> anyhow::Result<()> {
                     let w = env.world();
                     let ee = w.end_effector();
                     let p = [ee[0], ee[1]];
-                    let others = Zone::ALL
+                    let mut others = Zone::ALL
                         .iter()
                         .map(|&z| w.zone(z))
                         .chain([w.bin()])
                         .filter(|r| *r != region);
                     let over = if region.contains(p) {
                         0
-                    } else if others.clone().any(|r| r.contains(p)) {
+                    } else if others.any(|r| r.contains(p)) {
                         1
                     } else {
                         2
