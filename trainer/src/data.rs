@@ -35,17 +35,33 @@ pub fn centroid(frame: &[u8], h: usize, w: usize, rgb: [u8; 3]) -> Option<[f32; 
     })
 }
 
-/// [`Episode::blocks_xy`] for `steps` frames.
-fn image_positions(frames: &[u8], steps: usize, h: usize, w: usize) -> Vec<f32> {
+/// Per frame of `steps`, the [`centroid`] `[x, y]` of each of `colours` in turn (`NaN` where the
+/// colour is not drawn, or is `None`): [`Episode::blocks_xy`] with every block colour,
+/// [`Episode::dest_xy`] with the destination's floor colour.
+fn image_positions(
+    frames: &[u8],
+    steps: usize,
+    h: usize,
+    w: usize,
+    colours: &[Option<[u8; 3]>],
+) -> Vec<f32> {
     let px = 3 * h * w;
-    let mut blocks = Vec::with_capacity(BLOCKS_XY * steps);
+    let mut xy = Vec::with_capacity(2 * colours.len() * steps);
     for k in 0..steps {
         let frame = &frames[k * px..(k + 1) * px];
-        for c in Colour::ALL {
-            blocks.extend_from_slice(&centroid(frame, h, w, c.rgb()).unwrap_or([f32::NAN; 2]));
+        for c in colours {
+            xy.extend_from_slice(
+                &c.and_then(|c| centroid(frame, h, w, c))
+                    .unwrap_or([f32::NAN; 2]),
+            );
         }
     }
-    blocks
+    xy
+}
+
+/// The block colours in [`Episode::blocks_xy`] order.
+fn block_colours() -> Vec<Option<[u8; 3]>> {
+    Colour::ALL.iter().map(|c| Some(c.rgb())).collect()
 }
 
 /// The floor colour of the region a subtask of `kind` brings its block to (the bin or a zone), or
@@ -57,24 +73,6 @@ pub fn destination_rgb(kind: SubtaskKind) -> Option<[u8; 3]> {
         SubtaskKind::PickPlaceBin => Some(BIN_FLOOR),
         SubtaskKind::PickPlaceZone(z) | SubtaskKind::Push(z) => Some(ZONES[z as usize]),
     }
-}
-
-/// [`Episode::dest_xy`] for `steps` frames: the [`centroid`] of the visible floor of the region
-/// drawn in `rgb` (blocks and the arm on it shift it a little), `NaN` without a region.
-fn destination_positions(
-    frames: &[u8],
-    steps: usize,
-    h: usize,
-    w: usize,
-    rgb: Option<[u8; 3]>,
-) -> Vec<f32> {
-    let px = 3 * h * w;
-    (0..steps)
-        .flat_map(|k| {
-            rgb.and_then(|c| centroid(&frames[k * px..(k + 1) * px], h, w, c))
-                .unwrap_or([f32::NAN; 2])
-        })
-        .collect()
 }
 
 /// One demonstration held in memory.
@@ -101,7 +99,8 @@ pub struct Episode {
     /// [`Episode::target_xy`].
     pub named: Option<usize>,
     /// Per tick `[x, y]` (−1..1) of the region the first subtask brings its block to (the bin or
-    /// a zone; [`destination_rgb`]), `NaN` for a reach or where hidden. The auxiliary target of
+    /// a zone; [`destination_rgb`]): the centroid of its visible floor, which blocks and the arm
+    /// on it shift a little; `NaN` for a reach or where hidden. The auxiliary target of
     /// `LossWeights::frame_dest_aux`.
     pub dest_xy: Vec<f32>,
     /// Ticks before this one are a recovery demonstration's decoy (the data set's
@@ -210,8 +209,8 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
         let named = first.and_then(|s| Colour::ALL.iter().position(|&c| c == s.colour));
         let dest = first.and_then(|s| destination_rgb(s.kind));
         out.push(Episode {
-            blocks_xy: image_positions(&ep.frames, t, h, w),
-            dest_xy: destination_positions(&ep.frames, t, h, w, dest),
+            blocks_xy: image_positions(&ep.frames, t, h, w, &block_colours()),
+            dest_xy: image_positions(&ep.frames, t, h, w, &[dest]),
             named,
             joints: ep.joint_positions,
             frames: ep.frames,
@@ -607,7 +606,7 @@ mod tests {
             for seed in 0..6 {
                 let world = World::new(&dynamind_sim::default_config(), &task, seed);
                 cam.render(&world, &mut img);
-                let got = destination_positions(&img, 1, 64, 64, destination_rgb(kind));
+                let got = image_positions(&img, 1, 64, 64, &[destination_rgb(kind)]);
                 let r = match region {
                     "bin" => world.bin(),
                     "left" => world.zone(dynamind_sim::tasks::Zone::Left),
@@ -644,7 +643,7 @@ mod tests {
             let task = Task::from_id("reach/green").unwrap();
             let world = World::new(&dynamind_sim::default_config(), &task, seed);
             cam.render(&world, &mut img);
-            let blocks = image_positions(&img, 1, 64, 64);
+            let blocks = image_positions(&img, 1, 64, 64, &block_colours());
             let green = Colour::ALL.iter().position(|&c| c == Colour::Green);
             let target = one_frame(blocks.clone(), green).target_xy(0);
             for (k, b) in world.blocks().iter().enumerate() {
@@ -670,7 +669,7 @@ mod tests {
         // A colour that is not in the picture is NaN, and so is the target with no named block.
         let blank = vec![0u8; 3 * 8 * 8];
         assert_eq!(centroid(&blank, 8, 8, Colour::Red.rgb()), None);
-        let t = one_frame(image_positions(&blank, 1, 8, 8), None).target_xy(0);
+        let t = one_frame(image_positions(&blank, 1, 8, 8, &block_colours()), None).target_xy(0);
         assert!(t.iter().all(|v| v.is_nan()));
         // Two pixels at (1, 2) and (3, 2) of an 8×8 image: mean (2, 2) → ((2.5 / 8)·2 − 1, …).
         let mut two = vec![0u8; 3 * 64];
