@@ -268,6 +268,12 @@ pub struct Batch {
     pub dest_xy: Vec<f32>,
     /// `[B, T, J]` from [`Episode::joints`].
     pub joints: Vec<f32>,
+    /// `[B·T]`: the (episode, frame) each tick was taken from (a padded tick repeats the
+    /// episode's last frame).
+    pub origin: Vec<(usize, usize)>,
+    /// `[B·T, D]` frame embeddings, when they come from a table instead of the encoder
+    /// ([`crate::train::TrainConfig::encoder_frozen`]); `None` from [`sample_batch`].
+    pub embeddings: Option<Vec<f32>>,
 }
 
 impl Batch {
@@ -311,6 +317,8 @@ pub fn sample_batch(
         blocks_xy: Vec::with_capacity(b * t * BLOCKS_XY),
         dest_xy: Vec::with_capacity(b * t * 2),
         joints: Vec::with_capacity(b * t * (a - 1)),
+        origin: Vec::with_capacity(b * t),
+        embeddings: None,
     };
     for _ in 0..b {
         let ei = rng.below(episodes.len());
@@ -326,6 +334,7 @@ pub fn sample_batch(
             let i = (start + k).min(ep.steps - 1);
             batch.valid.push(start + k < ep.steps);
             batch.imitate.push(i >= ep.imitate_from);
+            batch.origin.push((ei, i));
             batch.pixels.extend(
                 ep.frames[i * px..(i + 1) * px]
                     .iter()

@@ -155,6 +155,12 @@ pub struct TrainConfig {
     /// the instruction and the layout say where to go) relative to every other tick's 1.
     #[serde(default = "one")]
     pub first_window_action_weight: f32,
+    /// The encoder stays as pre-training left it: the policy steps take every frame's embedding
+    /// from a table computed once ([`Trainer::freeze_encoder`]: each frame of each episode with
+    /// its instruction) instead of running the encoder forward and backward on every batch.
+    /// The frame read-outs then train only in pre-training; `encoder_grad_scale` must be 0.
+    #[serde(default)]
+    pub encoder_frozen: bool,
 }
 
 fn one() -> f32 {
@@ -215,6 +221,7 @@ impl TrainConfig {
             encoder_pretrain_steps: 0,
             encoder_pretrain_frames: default_pretrain_frames(),
             first_window_action_weight: 1.0,
+            encoder_frozen: false,
         }
     }
 
@@ -299,6 +306,13 @@ impl TrainConfig {
                 self.encoder_pretrain_steps
             ));
         }
+        if self.encoder_frozen && self.encoder_grad_scale != 0.0 {
+            return Err(format!(
+                "encoder_grad_scale = {}: a frozen encoder (encoder_frozen) takes no gradient; \
+                 set it to 0",
+                self.encoder_grad_scale
+            ));
+        }
         if self.encoder_pretrain_steps > 0 && self.encoder_pretrain_frames == 0 {
             return Err("encoder_pretrain_frames = 0: must be positive".into());
         }
@@ -370,10 +384,14 @@ pub fn batch_losses(
     let nw = t / c;
     let (hh, ww) = (usize::from(s.image_height), usize::from(s.image_width));
 
-    // Frames → embeddings and scores (eq. 1).
-    let pixels = tensor(batch.pixels.clone(), [b * t, 3, hh, ww], device);
-    let q_frames = tensor(per_frame(&batch.q, d, t), [b * t, d], device);
-    let e_raw = model.encoder.forward(pixels, q_frames); // [B·T, D]
+    // Frames → embeddings (a frozen encoder's come from its table) and scores (eq. 1).
+    let e_raw = match &batch.embeddings {
+        Some(e) => tensor(e.clone(), [b * t, d], device),
+        None => model.encoder.forward(
+            tensor(batch.pixels.clone(), [b * t, 3, hh, ww], device),
+            tensor(per_frame(&batch.q, d, t), [b * t, d], device),
+        ),
+    }; // [B·T, D]
     // What the policy sees: the same values, its gradient into the encoder scaled.
     let e = scale_grad(e_raw.clone(), cfg.encoder_grad_scale);
     let w = match s.weighting {
@@ -501,7 +519,8 @@ pub fn batch_losses(
     }
     let lw = &cfg.loss_weights;
     let mut l_aux = match &net.aux {
-        Some(aux) if lw.frame_aux() => {
+        // A frozen encoder's read-outs trained in pre-training; here they would learn nothing.
+        Some(aux) if lw.frame_aux() && batch.embeddings.is_none() => {
             frame_aux_loss(aux, e_raw, batch.truth(), &batch.valid, lw, device)
         }
         _ => zero(),
@@ -767,6 +786,8 @@ pub struct Trainer {
     pub cfg: TrainConfig,
     /// Instruction embeddings, one per episode.
     pub qs: Vec<Vec<f32>>,
+    /// With `encoder_frozen`: every frame's embedding, `[steps, D]` per episode, once built.
+    frozen: Option<Vec<Vec<f32>>>,
     /// The autodiff device.
     pub device: Device,
 }
@@ -795,6 +816,7 @@ impl Trainer {
             step: 0,
             cfg,
             qs,
+            frozen: None,
             device,
         }
     }
@@ -927,11 +949,58 @@ impl Trainer {
         Ok(())
     }
 
+    /// With `encoder_frozen`, build the embedding table of every frame of `episodes` (each with
+    /// its episode's instruction) from the encoder as it is now; [`Trainer::step`] does this at
+    /// its first call if it has not been done. Without it, does nothing.
+    pub fn freeze_encoder(&mut self, episodes: &[Episode]) {
+        if !self.cfg.encoder_frozen || self.frozen.is_some() {
+            return;
+        }
+        let s = &self.cfg.spec;
+        let (h, w, d) = (
+            usize::from(s.image_height),
+            usize::from(s.image_width),
+            usize::from(s.embed_dim),
+        );
+        let px = 3 * h * w;
+        // Burn draws weights at their first use: a fresh encoder draws them here, where an
+        // unfrozen one would at the first batch, before the table copies them.
+        let _ = self.net().model.encoder.forward(
+            Tensor::zeros([1, 3, h, w], &self.device),
+            Tensor::zeros([1, d], &self.device),
+        );
+        let encoder = self.net().model.encoder.valid();
+        let device = Device::flex();
+        const CHUNK: usize = 256;
+        let table = episodes
+            .iter()
+            .zip(&self.qs)
+            .map(|(ep, q)| {
+                let mut out = Vec::with_capacity(ep.steps * d);
+                for lo in (0..ep.steps).step_by(CHUNK) {
+                    let n = CHUNK.min(ep.steps - lo);
+                    let pixels = ep.frames[lo * px..(lo + n) * px]
+                        .iter()
+                        .map(|&p| f32::from(p))
+                        .collect();
+                    let e = encoder.forward(
+                        tensor(pixels, [n, 3, h, w], &device),
+                        tensor(q.repeat(n), [n, d], &device),
+                    );
+                    out.extend(host(e));
+                }
+                out
+            })
+            .collect();
+        self.frozen = Some(table);
+    }
+
     /// Run one optimisation step; returns its log row.
     pub fn step(&mut self, episodes: &[Episode]) -> LogRow {
+        self.freeze_encoder(episodes);
         let t0 = std::time::Instant::now();
         let cfg = &self.cfg;
-        let batch = sample_batch(
+        let mut batch = sample_batch(
             episodes,
             &self.qs,
             &cfg.spec,
@@ -940,6 +1009,14 @@ impl Trainer {
             cfg.start_prob,
             &mut self.rng,
         );
+        if let Some(table) = &self.frozen {
+            let d = usize::from(cfg.spec.embed_dim);
+            let mut e = Vec::with_capacity(batch.origin.len() * d);
+            for &(ei, i) in &batch.origin {
+                e.extend_from_slice(&table[ei][i * d..(i + 1) * d]);
+            }
+            batch.embeddings = Some(e);
+        }
         let net = self.net.take().expect("model present between steps");
         let losses = batch_losses(&net, &batch, cfg, self.step, &mut self.rng, &self.device);
         let total = scalar(&losses.total);
@@ -1551,6 +1628,51 @@ mod tests {
                 .frame_dest
                 .is_none()
         );
+    }
+
+    #[test]
+    fn a_frozen_encoder_trains_the_policy_exactly_as_a_detached_one_from_its_table() {
+        let _serial = crate::serial_test();
+        let mut spec = tiny_spec();
+        spec.encoder_film = true; // the table must pair each frame with its own instruction
+        let eps = synthetic_episodes(&spec, 6, 12, 4);
+        assert_ne!(eps[0].instruction, eps[1].instruction);
+        let mut cfg = TrainConfig::new(spec, 5, 3);
+        cfg.batch = 3;
+        cfg.segment_frames = 8;
+        cfg.encoder_grad_scale = 0.0;
+        // One trainer after the other: burn draws weights lazily from one seeded stream.
+        let run = |cfg: &TrainConfig| {
+            let mut tr = Trainer::new(cfg.clone(), &eps);
+            let rows: Vec<LogRow> = (0..5).map(|_| tr.step(&eps)).collect();
+            (probe(&tr, &eps), rows, tr)
+        };
+        let (want, want_rows, _) = run(&cfg);
+        cfg.encoder_frozen = true;
+        let (got, rows, tr) = run(&cfg);
+        for (step, (a, b)) in want_rows.iter().zip(&rows).enumerate() {
+            for (name, x, y) in [
+                ("total", a.total, b.total),
+                ("action_mse", a.action_mse, b.action_mse),
+                ("dynamics", a.dynamics, b.dynamics),
+                ("consistency", a.consistency, b.consistency),
+            ] {
+                assert!((x - y).abs() < 1e-5, "step {step} {name}: {x} vs {y}");
+            }
+        }
+        let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-4);
+        assert!(close(&got.0, &want.0) && close(&got.1, &want.1), "the same weights");
+        // The table holds what the encoder gives (episode 0, frame 0 is what `probe` encodes).
+        let d = usize::from(cfg.spec.embed_dim);
+        assert!(close(&tr.frozen.as_ref().unwrap()[0][..d], &got.0));
+        // A frame read-out would move an unfrozen encoder; a frozen one it leaves alone.
+        cfg.loss_weights.joints_aux = 1.0;
+        let (got, rows, tr) = run(&cfg);
+        assert!(rows.iter().all(|r| r.aux == 0.0), "no read-out trains in the policy steps");
+        assert!(close(&tr.frozen.as_ref().unwrap()[0][..d], &got.0), "encoder unchanged");
+        cfg.encoder_grad_scale = 0.1;
+        let msg = cfg.validate().unwrap_err();
+        assert!(msg.contains("encoder_grad_scale = 0.1") && msg.contains("encoder_frozen"));
     }
 
     #[test]

@@ -168,6 +168,11 @@ pub struct FitArgs {
     /// Steps of training the encoder alone on the blocks/joints read-outs before the policy.
     #[arg(long)]
     encoder_pretrain_steps: Option<usize>,
+    /// Keep the encoder as pre-training left it: the policy steps read each frame's embedding
+    /// from a table computed once instead of running the encoder on every batch (faster steps;
+    /// sets the encoder gradient scale to 0).
+    #[arg(long)]
+    encoder_frozen: bool,
     /// Weight of the action loss on each episode's first-window ticks (others weigh 1).
     #[arg(long)]
     first_window_action_weight: Option<f32>,
@@ -299,6 +304,10 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     if let Some(x) = a.frame_dest_aux_weight {
         cfg.loss_weights.frame_dest_aux = x;
     }
+    if a.encoder_frozen {
+        cfg.encoder_frozen = true;
+        cfg.encoder_grad_scale = 0.0;
+    }
     if let Some(x) = a.encoder_grad_scale {
         cfg.encoder_grad_scale = x;
     }
@@ -395,6 +404,14 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
             None => pretrain(&mut trainer, &episodes, &a.out.join(PRETRAIN_CSV_FILE))?,
         }
         trainer.save_pretrained(&a.out, &pretrain_key)?;
+    }
+    if cfg.encoder_frozen {
+        let t = std::time::Instant::now();
+        trainer.freeze_encoder(&episodes);
+        eprintln!(
+            "frozen encoder: embedded {frames} frames in {:.0} s",
+            t.elapsed().as_secs_f64()
+        );
     }
     let t0 = std::time::Instant::now();
     let start = trainer.step;
@@ -621,5 +638,17 @@ mod tests {
         let mut want = TrainConfig::recipe(2500, 0);
         want.hybrid.decay_steps = 900;
         assert_eq!(config(&["--hybrid-decay-steps", "900"]), want);
+    }
+
+    #[test]
+    fn encoder_frozen_sets_the_gradient_scale_to_zero_and_refuses_another() {
+        let mut want = TrainConfig::recipe(2500, 0);
+        want.encoder_frozen = true;
+        want.encoder_grad_scale = 0.0;
+        assert_eq!(config(&["--encoder-frozen"]), want);
+        let base = ["fit", "--data", "d", "--out", "r", "--encoder-frozen"];
+        let args = Fit::parse_from(base.iter().chain(&["--encoder-grad-scale", "0.1"])).a;
+        let msg = build_config(&args).unwrap_err().to_string();
+        assert!(msg.contains("encoder_grad_scale = 0.1"), "{msg}");
     }
 }
