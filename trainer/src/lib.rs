@@ -21,6 +21,19 @@
 //!   extrapolate them and ignore the camera ("copycat"); our first demo model did exactly that and
 //!   failed closed loop. Training therefore zeroes a tick's whole action history with probability
 //!   `action_dropout` (0.5) and adds `action_noise_rad` (0.1 rad) Gaussian noise otherwise.
+//! - **Eq. 2's denominator** is `max(Σ w_t, FUSION_EPS)` (the runtime's too), so a window whose
+//!   scores all underflow fuses to `h = 0`, not NaN. That guard is also a way out for training:
+//!   below it `h_n` shrinks with the scores, and the dynamics MSE (its targets are the `h_n`) and
+//!   the consistency loss (0 on the zero vector) both fall. With the encoder frozen the scorer took
+//!   it within 500 steps (every score ≈ 1e-27, dynamics MSE ≈ 1e-4: the reasoner predicted
+//!   nothing). The score guard ([`losses::score_guard_loss`], weight `loss_weights.score_guard`,
+//!   1 by default) is 0 while every window's `Σ w_t ≥ 100·FUSION_EPS` and pulls the sum back up in
+//!   log space below it, so `h_n` stays the weighted mean of eq. 2.
+//! - **Frozen encoder** (not in the paper, which trains `Φ_im` end to end): the recipe pre-trains
+//!   the encoder on frame read-outs (block, target and destination positions, joints) and then
+//!   freezes it (`encoder_frozen`), so the policy steps read every frame's embedding from a table
+//!   computed once. A step then costs about a seventh, and 10 000 steps fit the budget where
+//!   2500 end-to-end ones did (trainer README, session 15).
 //! - **Masks**: both transformers are causal and their inputs left-aligned, so the padding masks of
 //!   the graphs only select which output to read; padded slots never reach a valid output.
 #![deny(unsafe_code)]

@@ -132,6 +132,26 @@ pub fn action_losses(
     (mse, (bce * mask).sum() / count)
 }
 
+/// The smallest score sum `Σ w_t` of a window the score guard leaves alone: a hundred times
+/// eq. 2's guard `FUSION_EPS`, below which `h_n` is no longer the weighted mean of its frames
+/// but shrinks toward 0 with the scores.
+pub const SCORE_FLOOR: f32 = 100.0 * FUSION_EPS;
+
+/// The score guard (not in the paper): mean over valid windows of
+/// `max(0, ln SCORE_FLOOR − ln Σ_t w_t)`, `w [B, W, C, 1]`, `mask [B, W]`. Eq. 2 is the weighted
+/// mean only while `Σ w_t ≥ FUSION_EPS`; below it every `h_n` shrinks toward 0, and the
+/// dynamics MSE (whose targets are the `h_n` themselves) and the consistency loss (0 on the zero
+/// vector) both fall, so a scorer the encoder cannot help drives every score to 0 and the
+/// dynamics to nothing. The guard is 0 above the floor and pushes the sum back up in log space
+/// (a finite pull even for scores of 1e-30) below it.
+pub fn score_guard_loss(w: Tensor<4>, mask: Tensor<2>) -> Tensor<1> {
+    let [b, n, _, _] = w.dims();
+    let sum = w.sum_dim(2).reshape([b, n]).clamp_min(f32::MIN_POSITIVE);
+    let short = (sum.log().neg() + SCORE_FLOOR.ln()).clamp_min(0.0);
+    let count = mask.clone().sum().clamp_min(1.0);
+    (short * mask).sum() / count
+}
+
 /// A float tensor from host values.
 pub fn tensor<const N: usize>(v: Vec<f32>, shape: [usize; N], device: &Device) -> Tensor<N> {
     Tensor::from_data(TensorData::new(v, shape), device)
@@ -192,6 +212,29 @@ mod tests {
         let g = w.grad(&l.backward()).expect("scores get a gradient");
         let g = g.to_data().try_to_vec::<f32>().unwrap();
         assert!(g.iter().all(|v| v.is_finite()), "gradient {g:?}");
+    }
+
+    #[test]
+    fn score_guard_by_hand() {
+        let _serial = crate::serial_test();
+        // 3 windows of C = 2: sums 2e-5 (below the floor 1e-4: ln 5), 0.5 (above: 0), and 1e-9
+        // masked out. Mean over the two valid windows = ln 5 / 2.
+        let ad = Device::flex().autodiff();
+        let w = tensor(vec![1e-5, 1e-5, 0.2, 0.3, 1e-9, 0.0], [1, 3, 2, 1], &ad).require_grad();
+        let m = tensor(vec![1., 1., 0.], [1, 3], &ad);
+        let l = score_guard_loss(w.clone(), m);
+        close(scalar(&l), 5f32.ln() / 2.0);
+        // d/dw of −ln(Σw)/2 = −1/(2·2e-5) for both frames of window 1; nothing elsewhere.
+        let g = w
+            .grad(&l.backward())
+            .unwrap()
+            .to_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        for v in &g[..2] {
+            assert!((v / -25000.0 - 1.0).abs() < 1e-3, "{g:?}");
+        }
+        assert_eq!(&g[2..], &[0.0; 4]);
     }
 
     #[test]

@@ -8,7 +8,7 @@ use crate::data::{
 use crate::files::{FileError, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
-    saliency_loss, scalar, tensor,
+    saliency_loss, scalar, score_guard_loss, tensor,
 };
 use crate::model::{AuxHeads, DynaMind, TrainNet, index_tensor, newest_slot_proprio, pick_per_row};
 use crate::rng::Rng;
@@ -53,6 +53,12 @@ pub struct LossWeights {
     /// region depends on the instruction, so, like `frame_target_aux`, it is meant for FiLM.
     #[serde(default)]
     pub frame_dest_aux: f32,
+    /// The score guard ([`crate::losses::score_guard_loss`]): keeps each window's score sum
+    /// above `SCORE_FLOOR`, where eq. 2 is the weighted mean of the window's frames; 0 = off (what
+    /// configurations written before it existed mean). Only the DynaMind variant with learned
+    /// weighting has scores that matter.
+    #[serde(default)]
+    pub score_guard: f32,
 }
 
 impl LossWeights {
@@ -206,6 +212,7 @@ impl TrainConfig {
                 joints_aux: 0.0,
                 frame_target_aux: 0.0,
                 frame_dest_aux: 0.0,
+                score_guard: 1.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
             detach_dynamics: false,
@@ -229,10 +236,11 @@ impl TrainConfig {
     /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
     /// found it needs: 1800 steps of encoder pre-training on the frame read-outs (block
     /// positions, measured joints, and at weight 8 each the named block and the destination
-    /// region its first subtask brings it to), those read-outs kept on
-    /// during policy training with a tenth of the policy's gradient into the encoder, the first
-    /// window's ticks weighted 10 in the action loss, and the hybrid goal reaching the predicted
-    /// dynamics after a fifth of the steps. `recipe(2500, 0)` is `runs/demo`'s configuration.
+    /// region its first subtask brings it to), then the encoder frozen (its embeddings read from
+    /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
+    /// weighted 10 in the action loss, the score guard on, and the hybrid goal reaching the
+    /// predicted dynamics after a fifth of the steps. `recipe(10000, 0)` is `runs/demo`'s
+    /// configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
         c.loss_weights.target_aux = 1.0;
@@ -241,7 +249,8 @@ impl TrainConfig {
         c.loss_weights.frame_target_aux = 8.0;
         c.loss_weights.frame_dest_aux = 8.0;
         c.hybrid.decay_steps = steps / 5;
-        c.encoder_grad_scale = 0.1;
+        c.encoder_frozen = true;
+        c.encoder_grad_scale = 0.0;
         c.encoder_pretrain_steps = 1800;
         c.first_window_action_weight = 10.0;
         c
@@ -279,6 +288,7 @@ impl TrainConfig {
             ("loss_weights.joints_aux", lw.joints_aux),
             ("loss_weights.frame_target_aux", lw.frame_target_aux),
             ("loss_weights.frame_dest_aux", lw.frame_dest_aux),
+            ("loss_weights.score_guard", lw.score_guard),
             ("encoder_grad_scale", self.encoder_grad_scale),
             (
                 "first_window_action_weight",
@@ -346,6 +356,8 @@ pub struct Losses {
     pub action_bce: f32,
     /// Weighted sum of the auxiliary losses (0 when they are off).
     pub aux: f32,
+    /// The score guard, unweighted (0 when no window is short of the floor, or it is off).
+    pub score_guard: f32,
 }
 
 /// Image positions with `NaN` for "not visible" → (values with 0 there, mask of 1 per visible
@@ -384,7 +396,7 @@ pub fn batch_losses(
     let nw = t / c;
     let (hh, ww) = (usize::from(s.image_height), usize::from(s.image_width));
 
-    // Frames → embeddings (a frozen encoder's come from its table) and scores (eq. 1).
+    // Frames → embeddings (a frozen encoder's come from its table).
     let e_raw = match &batch.embeddings {
         Some(e) => tensor(e.clone(), [b * t, d], device),
         None => model.encoder.forward(
@@ -394,24 +406,6 @@ pub fn batch_losses(
     }; // [B·T, D]
     // What the policy sees: the same values, its gradient into the encoder scaled.
     let e = scale_grad(e_raw.clone(), cfg.encoder_grad_scale);
-    let w = match s.weighting {
-        Weighting::Learned => model.scorer.forward(e.clone()),
-        Weighting::Equal => Tensor::ones([b * t, 1], device),
-        Weighting::Random => tensor(
-            (0..b * t).map(|_| rng.uniform()).collect(),
-            [b * t, 1],
-            device,
-        ),
-        Weighting::RandomFrame => {
-            let mut v = vec![0.0; b * t];
-            for win in 0..b * nw {
-                v[win * c + rng.below(c)] = 1.0;
-            }
-            tensor(v, [b * t, 1], device)
-        }
-    };
-    // Window fusion (eq. 2).
-    let h = fuse(e.clone().reshape([b, nw, c, d]), w.reshape([b, nw, c, 1])); // [B, W, D]
     let win_valid: Vec<f32> = (0..b * nw)
         .map(|i| f32::from(u8::from(batch.valid[(i / nw) * t + (i % nw) * c + c - 1])))
         .collect();
@@ -419,9 +413,34 @@ pub fn batch_losses(
     let q = tensor(batch.q.clone(), [b, d], device);
     let zero = || Tensor::<1>::zeros([1], device);
 
-    let (mut l_cons, mut l_sal, mut l_dyn) = (zero(), zero(), zero());
-    let mut preds = None;
+    let (mut l_cons, mut l_sal, mut l_dyn, mut l_guard) = (zero(), zero(), zero(), zero());
+    // The reasoner's predictions and the fused windows they are trained on (DynaMind only: the
+    // baselines use neither, and a graph branch no loss reads would stay in memory, step after
+    // step, slowing every later one).
+    let mut dynamics = None;
     if s.variant == Variant::Dynamind {
+        let w = match s.weighting {
+            Weighting::Learned => model.scorer.forward(e.clone()),
+            Weighting::Equal => Tensor::ones([b * t, 1], device),
+            Weighting::Random => tensor(
+                (0..b * t).map(|_| rng.uniform()).collect(),
+                [b * t, 1],
+                device,
+            ),
+            Weighting::RandomFrame => {
+                let mut v = vec![0.0; b * t];
+                for win in 0..b * nw {
+                    v[win * c + rng.below(c)] = 1.0;
+                }
+                tensor(v, [b * t, 1], device)
+            }
+        };
+        // Window fusion (eq. 2).
+        let w = w.reshape([b, nw, c, 1]);
+        let h = fuse(e.clone().reshape([b, nw, c, d]), w.clone()); // [B, W, D]
+        if s.weighting == Weighting::Learned && cfg.loss_weights.score_guard > 0.0 {
+            l_guard = score_guard_loss(w, win_mask.clone());
+        }
         // Eqs. 4–5 on the fused sequence and the per-window highest-variance frames.
         l_cons = consistency_loss(h.clone(), q.clone(), win_mask.clone(), cfg.seq_reduce);
         let e_host = host(e.clone().detach());
@@ -459,7 +478,7 @@ pub fn batch_losses(
             h.clone().detach(),
             tensor(dyn_mask, [b, nw], device),
         );
-        preds = Some(p);
+        dynamics = Some((p, h));
     }
 
     // Actor ticks: every valid tick whose history in the segment is what inference would see,
@@ -528,8 +547,8 @@ pub fn batch_losses(
     let (l_mse, l_bce) = if m == 0 {
         (zero(), zero())
     } else {
-        let goal = match (s.variant, preds) {
-            (Variant::Dynamind, Some(p)) => Tensor::cat(
+        let goal = match (s.variant, dynamics) {
+            (Variant::Dynamind, Some((p, h))) => Tensor::cat(
                 vec![
                     p.reshape([b * (nw + 1), d]),
                     h.clone().detach().reshape([b * nw, d]),
@@ -595,7 +614,8 @@ pub fn batch_losses(
         + l_cons.clone().mul_scalar(lw.consistency)
         + l_sal.clone().mul_scalar(lw.saliency)
         + l_dyn.clone().mul_scalar(lw.dynamics)
-        + (l_mse.clone() + l_bce.clone()).mul_scalar(lw.action);
+        + (l_mse.clone() + l_bce.clone()).mul_scalar(lw.action)
+        + l_guard.clone().mul_scalar(lw.score_guard);
     Losses {
         total,
         consistency: scalar(&l_cons),
@@ -604,6 +624,7 @@ pub fn batch_losses(
         action_mse: scalar(&l_mse),
         action_bce: scalar(&l_bce),
         aux: scalar(&l_aux),
+        score_guard: scalar(&l_guard),
     }
 }
 
@@ -720,17 +741,19 @@ pub struct LogRow {
     pub frames_per_s: f32,
     /// Weighted auxiliary losses (`LossWeights::target_aux`, `blocks_aux`); 0 when off.
     pub aux: f32,
+    /// The score guard, unweighted ([`crate::losses::score_guard_loss`]); 0 when no window's
+    /// scores are short of the floor.
+    pub score_guard: f32,
 }
 
 /// CSV header of the loss log.
-pub const CSV_HEADER: &str =
-    "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s,aux";
+pub const CSV_HEADER: &str = "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s,aux,score_guard";
 
 impl LogRow {
     /// The CSV line (no newline).
     pub fn csv(&self) -> String {
         format!(
-            "{},{:.6e},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.1},{:.6}",
+            "{},{:.6e},{:.4},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.1},{:.6},{:.6}",
             self.step,
             self.lr,
             self.p_gt,
@@ -741,17 +764,19 @@ impl LogRow {
             self.action_mse,
             self.action_bce,
             self.frames_per_s,
-            self.aux
+            self.aux,
+            self.score_guard
         )
     }
 
-    /// Parse a CSV line written by [`LogRow::csv`], or by the 10-column log of runs made before
-    /// the `aux` column (read as 0).
+    /// Parse a CSV line written by [`LogRow::csv`], or by the 10- and 11-column logs of runs
+    /// made before the `aux` and `score_guard` columns (read as 0).
     pub fn parse(line: &str) -> Option<LogRow> {
         let f: Vec<&str> = line.trim().split(',').collect();
-        if f.len() != 10 && f.len() != 11 {
+        if !(10..=12).contains(&f.len()) {
             return None;
         }
+        let optional = |i: usize| f.get(i).map_or(Some(0.0), |v| v.parse().ok());
         Some(LogRow {
             step: f[0].parse().ok()?,
             lr: f[1].parse().ok()?,
@@ -763,10 +788,8 @@ impl LogRow {
             action_mse: f[7].parse().ok()?,
             action_bce: f[8].parse().ok()?,
             frames_per_s: f[9].parse().ok()?,
-            aux: match f.get(10) {
-                Some(v) => v.parse().ok()?,
-                None => 0.0,
-            },
+            aux: optional(10)?,
+            score_guard: optional(11)?,
         })
     }
 }
@@ -1034,6 +1057,7 @@ impl Trainer {
             action_mse: losses.action_mse,
             action_bce: losses.action_bce,
             aux: losses.aux,
+            score_guard: losses.score_guard,
             frames_per_s: (batch.b * batch.t) as f32 / t0.elapsed().as_secs_f32().max(1e-6),
         };
         self.step += 1;
@@ -1268,13 +1292,14 @@ mod tests {
 
     #[test]
     fn the_default_recipe_is_what_trained_the_committed_demo_model() {
-        // runs/demo is the model the runtime's bundles come from (runtime/bundles/SOURCE); its
-        // config.json was written by `fit`. Without --config, `fit` trains exactly this.
+        // runs/demo is the default demo model (runtime/bundles/SOURCE says which run the runtime's
+        // bundles come from); its config.json was written by `fit`. Without --config, `fit`
+        // trains exactly this.
         let path =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../runs/demo/config.json");
         let text = std::fs::read_to_string(&path).unwrap();
         let demo: TrainConfig = serde_json::from_str(&text).unwrap();
-        assert_eq!(demo, TrainConfig::recipe(2500, 0));
+        assert_eq!(demo, TrainConfig::recipe(10000, 0));
         assert_eq!(demo.spec, ModelSpec::demo());
     }
 
@@ -1371,6 +1396,13 @@ mod tests {
         assert_eq!((row.step, row.aux), (3, 0.0));
         let new = LogRow { aux: 0.25, ..row };
         assert_eq!(LogRow::parse(&new.csv()).unwrap().aux, 0.25);
+        let newer = LogRow {
+            score_guard: 0.5,
+            ..new.clone()
+        };
+        assert_eq!(LogRow::parse(&newer.csv()).unwrap(), newer);
+        let eleven = "3,1.000000e-3,1.0000,0.5,-0.6,0.001,0.01,0.02,0.3,300.0,0.25";
+        assert_eq!(LogRow::parse(eleven).unwrap(), new);
         assert!(LogRow::parse("1,2,3").is_none());
     }
 
@@ -1661,15 +1693,24 @@ mod tests {
             }
         }
         let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-4);
-        assert!(close(&got.0, &want.0) && close(&got.1, &want.1), "the same weights");
+        assert!(
+            close(&got.0, &want.0) && close(&got.1, &want.1),
+            "the same weights"
+        );
         // The table holds what the encoder gives (episode 0, frame 0 is what `probe` encodes).
         let d = usize::from(cfg.spec.embed_dim);
         assert!(close(&tr.frozen.as_ref().unwrap()[0][..d], &got.0));
         // A frame read-out would move an unfrozen encoder; a frozen one it leaves alone.
         cfg.loss_weights.joints_aux = 1.0;
         let (got, rows, tr) = run(&cfg);
-        assert!(rows.iter().all(|r| r.aux == 0.0), "no read-out trains in the policy steps");
-        assert!(close(&tr.frozen.as_ref().unwrap()[0][..d], &got.0), "encoder unchanged");
+        assert!(
+            rows.iter().all(|r| r.aux == 0.0),
+            "no read-out trains in the policy steps"
+        );
+        assert!(
+            close(&tr.frozen.as_ref().unwrap()[0][..d], &got.0),
+            "encoder unchanged"
+        );
         cfg.encoder_grad_scale = 0.1;
         let msg = cfg.validate().unwrap_err();
         assert!(msg.contains("encoder_grad_scale = 0.1") && msg.contains("encoder_frozen"));

@@ -68,7 +68,7 @@ pub struct FitArgs {
     #[arg(long)]
     out: PathBuf,
     /// Optimiser steps (policy steps; encoder pre-training comes before them).
-    #[arg(long, default_value_t = 2500)]
+    #[arg(long, default_value_t = 10000)]
     steps: usize,
     /// Seed of initialisation and sampling.
     #[arg(long, default_value_t = 0)]
@@ -161,8 +161,14 @@ pub struct FitArgs {
     /// a zone; 0 = off; the recipe: 8; meant for --encoder-film, like the frame target).
     #[arg(long)]
     frame_dest_aux_weight: Option<f32>,
-    /// Factor on the gradient the policy losses send into the image encoder (1 = end to end, the
-    /// default; 0 = the encoder learns only from the blocks/joints read-outs).
+    /// Weight of the score guard: keeps each window's FrameScorer sum above the floor where eq. 2
+    /// is the weighted mean of its frames (below it the dynamics shrink toward 0; default 1,
+    /// 0 = off).
+    #[arg(long)]
+    score_guard_weight: Option<f32>,
+    /// Factor on the gradient the policy losses send into the image encoder (1 = end to end;
+    /// 0 = the encoder learns only from the frame read-outs). Needs an unfrozen encoder: the
+    /// recipe's is frozen (0), so this goes with a --config that is not.
     #[arg(long)]
     encoder_grad_scale: Option<f32>,
     /// Steps of training the encoder alone on the blocks/joints read-outs before the policy.
@@ -170,7 +176,8 @@ pub struct FitArgs {
     encoder_pretrain_steps: Option<usize>,
     /// Keep the encoder as pre-training left it: the policy steps read each frame's embedding
     /// from a table computed once instead of running the encoder on every batch (faster steps;
-    /// sets the encoder gradient scale to 0).
+    /// sets the encoder gradient scale to 0). The recipe has it; this is for a --config that
+    /// does not.
     #[arg(long)]
     encoder_frozen: bool,
     /// Weight of the action loss on each episode's first-window ticks (others weigh 1).
@@ -304,6 +311,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     if let Some(x) = a.frame_dest_aux_weight {
         cfg.loss_weights.frame_dest_aux = x;
     }
+    if let Some(x) = a.score_guard_weight {
+        cfg.loss_weights.score_guard = x;
+    }
     if a.encoder_frozen {
         cfg.encoder_frozen = true;
         cfg.encoder_grad_scale = 0.0;
@@ -427,6 +437,7 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
                 ("action_mse", row.action_mse),
                 ("action_bce", row.action_bce),
                 ("aux", row.aux),
+                ("score_guard", row.score_guard),
             ]
             .into_iter()
             .filter(|(_, v)| !v.is_finite())
@@ -523,7 +534,7 @@ fn progress(r: &LogRow, steps: usize, start: usize, t0: std::time::Instant) {
     let el = t0.elapsed().as_secs_f64();
     let eta = el / (done - start).max(1) as f64 * (steps - done) as f64;
     eprint!(
-        "\r[{}{}] {done}/{steps} loss {:.4} (act {:.4}+{:.4} dyn {:.4} cons {:.3} sal {:.3}) {:.0} frames/s eta {:.0}s ",
+        "\r[{}{}] {done}/{steps} loss {:.4} (act {:.4}+{:.4} dyn {:.4} cons {:.3} sal {:.3} guard {:.3}) {:.0} frames/s eta {:.0}s ",
         "#".repeat(fill),
         ".".repeat(width - fill),
         r.total,
@@ -532,6 +543,7 @@ fn progress(r: &LogRow, steps: usize, start: usize, t0: std::time::Instant) {
         r.dynamics,
         r.consistency,
         r.saliency,
+        r.score_guard,
         r.frames_per_s,
         eta
     );
@@ -629,26 +641,46 @@ mod tests {
     fn without_a_config_file_fit_trains_the_recipe_exactly() {
         // fit used to override the recipe's hybrid decay (steps / 5) with steps / 2 when no
         // --config was given, so what it trained was not `TrainConfig::recipe`.
-        assert_eq!(config(&[]), TrainConfig::recipe(2500, 0));
+        assert_eq!(config(&[]), TrainConfig::recipe(10000, 0));
         assert_eq!(
             config(&["--steps", "700", "--seed", "3"]),
             TrainConfig::recipe(700, 3)
         );
         // A flag still overrides its field, and only that field.
-        let mut want = TrainConfig::recipe(2500, 0);
+        let mut want = TrainConfig::recipe(10000, 0);
         want.hybrid.decay_steps = 900;
         assert_eq!(config(&["--hybrid-decay-steps", "900"]), want);
     }
 
     #[test]
     fn encoder_frozen_sets_the_gradient_scale_to_zero_and_refuses_another() {
-        let mut want = TrainConfig::recipe(2500, 0);
+        // The recipe is frozen; an older end-to-end configuration is frozen by the flag.
+        assert!(TrainConfig::recipe(10000, 0).encoder_frozen);
+        let old = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../runs/compare-dest/dynamind-s0/config.json"
+        );
+        let mut want = read_config(Path::new(old)).unwrap();
+        assert!(!want.encoder_frozen && want.encoder_grad_scale == 0.1);
         want.encoder_frozen = true;
         want.encoder_grad_scale = 0.0;
-        assert_eq!(config(&["--encoder-frozen"]), want);
-        let base = ["fit", "--data", "d", "--out", "r", "--encoder-frozen"];
-        let args = Fit::parse_from(base.iter().chain(&["--encoder-grad-scale", "0.1"])).a;
-        let msg = build_config(&args).unwrap_err().to_string();
-        assert!(msg.contains("encoder_grad_scale = 0.1"), "{msg}");
+        let args = ["--config", old, "--steps", "2500", "--encoder-frozen"];
+        assert_eq!(config(&args), want);
+        let base = [
+            "fit",
+            "--data",
+            "d",
+            "--out",
+            "r",
+            "--encoder-grad-scale",
+            "0.1",
+        ];
+        let msg = build_config(&Fit::parse_from(base).a)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("encoder_grad_scale = 0.1") && msg.contains("encoder_frozen"),
+            "{msg}"
+        );
     }
 }
