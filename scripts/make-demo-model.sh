@@ -1,26 +1,28 @@
 #!/usr/bin/env bash
 # Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
 # (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps with the frame
-# read-outs, the destination one included, then the policy)
+# read-outs, the destination one included, then the encoder frozen and 10 000 policy steps)
 # on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
-# run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with the
-# sha256 in runtime/bundles/SOURCE. (Checked 2026-12-18 on the previous runs/demo, e49, through
+# run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with
+# runs/demo's (sha256sum). (Checked 2026-12-18 on the previous runs/demo, e49, through
 # pre-training step 700, whose loss log matched to every printed digit; the whole run was not
-# repeated. The current runs/demo, e53, loaded its pre-training from an earlier run of the same
-# pre-training configuration and seed (`fit --pretrained-from`); pre-training draws from its own
-# seeded stream, so the inline path here should give the same bytes, not checked end to end.)
+# repeated. The runs/demo of sessions 14 (e53) and 15 (the frozen-encoder recipe) loaded their
+# pre-training from an earlier run of the same pre-training configuration and seed (`fit
+# --pretrained-from`); pre-training draws from its own seeded stream, so the inline path here
+# should give the same bytes, not checked end to end.)
 #
 #   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]      (default RUN_DIR runs/demo-repro;
 #                                                                 runs/demo is committed)
 #
 # The data set (scripts/record-demo-data.sh: 3200 expert episodes, 1.3 GB) is not committed;
-# it is recreated byte for byte in a few seconds. Training takes
-# about 40 min alone on a 2-core machine (release build).
+# it is recreated byte for byte in a few seconds. Training takes about 35 min on a 2-core
+# machine (release build; measured in parts: pre-training 880 s alone, the frozen encoder's
+# embedding table 117-168 s and 10 000 policy steps 851-1093 s each beside another training).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-data/big3200}
 RUN=${2:-runs/demo-repro}
-STEPS=${3:-2500}
+STEPS=${3:-10000}
 
 scripts/record-demo-data.sh "$DATA"
 cargo build --release -p dynamind-trainer --bin dynamind-train
