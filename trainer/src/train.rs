@@ -10,7 +10,9 @@ use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, score_guard_loss, tensor,
 };
-use crate::model::{AuxHeads, DynaMind, TrainNet, index_tensor, newest_slot_proprio, pick_per_row};
+use crate::model::{
+    AuxHeads, DynaMind, Encoder, TrainNet, index_tensor, newest_slot_proprio, pick_per_row,
+};
 use crate::rng::Rng;
 use burn::module::Module;
 use burn::optim::grad_clipping::GradientClippingConfig;
@@ -947,15 +949,7 @@ impl Trainer {
         // Draw every initial weight in the order pre-training does — the encoder's at its first
         // forward pass, the rest when its optimiser first visits the model — with a step that
         // changes nothing (learning rate 0), so the policy's weights are what they would have been.
-        let (h, w) = (
-            usize::from(cfg.spec.image_height),
-            usize::from(cfg.spec.image_width),
-        );
-        let d = usize::from(cfg.spec.embed_dim);
-        let emb = net.model.encoder.forward(
-            Tensor::zeros([1, 3, h, w], &self.device),
-            Tensor::zeros([1, d], &self.device),
-        );
+        let emb = blank_frame_embedding(&net.model.encoder, &cfg.spec, &self.device);
         let grads = GradientsParams::from_grads(emb.sum().backward(), &net);
         let mut optim = cfg.optimizer();
         let mut net = optim.step(0.0, net, grads);
@@ -986,12 +980,9 @@ impl Trainer {
             usize::from(s.embed_dim),
         );
         let px = 3 * h * w;
-        // Burn draws weights at their first use: a fresh encoder draws them here, where an
-        // unfrozen one would at the first batch, before the table copies them.
-        let _ = self.net().model.encoder.forward(
-            Tensor::zeros([1, 3, h, w], &self.device),
-            Tensor::zeros([1, d], &self.device),
-        );
+        // A fresh encoder draws its weights here, where an unfrozen one would at the first
+        // batch, before the table copies them.
+        let _ = blank_frame_embedding(&self.net().model.encoder, s, &self.device);
         let encoder = self.net().model.encoder.valid();
         let device = Device::flex();
         const CHUNK: usize = 256;
@@ -1063,6 +1054,19 @@ impl Trainer {
         self.step += 1;
         row
     }
+}
+
+/// The encoder on one all-zero frame and instruction. Burn draws weights at their first use, so
+/// this draws the encoder's (if they are not drawn yet) at a point of the caller's choosing.
+fn blank_frame_embedding(encoder: &Encoder, spec: &ModelSpec, device: &Device) -> Tensor<2> {
+    let (h, w) = (
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    encoder.forward(
+        Tensor::zeros([1, 3, h, w], device),
+        Tensor::zeros([1, usize::from(spec.embed_dim)], device),
+    )
 }
 
 /// Checkpoint sub-directory of a run.
