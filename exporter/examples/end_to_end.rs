@@ -1,6 +1,8 @@
 //! Run a bundle tick by tick over a run's golden episodes (images + instruction text), feeding its
 //! own outputs back through the rings as the runtime does, and report the action error vs the
-//! golden `act.action`: `cargo run -p dynamind-exporter --example end_to_end -- RUN BUNDLE`.
+//! golden `act.action`: `cargo run -p dynamind-exporter --example end_to_end -- RUN BUNDLE
+//! [frame=B2] [reason=B2] [act=B2]` (an override takes that role's graph from bundle B2, e.g. an
+//! fp32 graph inside an int8 bundle, to see which graph the error comes from).
 //! Per-graph gates see golden inputs; this shows how int8 error compounds through the rings.
 
 use anyhow::{Context, bail};
@@ -13,8 +15,8 @@ use std::collections::{HashMap, VecDeque};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.len() != 2 {
-        bail!("usage: end_to_end RUN_DIR BUNDLE_DIR");
+    if args.len() < 2 {
+        bail!("usage: end_to_end RUN_DIR BUNDLE_DIR [frame=DIR] [reason=DIR] [act=DIR]");
     }
     let (run, bundle) = (
         std::path::Path::new(&args[0]),
@@ -28,6 +30,29 @@ fn main() -> anyhow::Result<()> {
             g.role,
             check::load(g.role, &std::fs::read(bundle.join(&g.file))?)?,
         );
+    }
+    for o in &args[2..] {
+        let (role, dir) = o.split_once('=').context("override: ROLE=BUNDLE_DIR")?;
+        let role = match role {
+            "frame" => GraphRole::Frame,
+            "reason" => GraphRole::Reason,
+            "act" => GraphRole::Act,
+            _ => bail!("override {o}: the role is frame, reason or act"),
+        };
+        let other = Manifest::read(std::path::Path::new(dir))?;
+        let g = other
+            .graphs
+            .iter()
+            .find(|g| g.role == role)
+            .with_context(|| format!("{dir} has no {role:?} graph"))?;
+        plans.insert(
+            role,
+            check::load(
+                role,
+                &std::fs::read(std::path::Path::new(dir).join(&g.file))?,
+            )?,
+        );
+        println!("{role:?} graph from {dir} ({:?})", other.precision);
     }
     let bytes = std::fs::read(run.join("golden.safetensors"))?;
     let st = SafeTensors::deserialize(&bytes)?;
@@ -43,6 +68,9 @@ fn main() -> anyhow::Result<()> {
     let a = spec.action_dim();
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let (mut worst, mut agree, mut ticks) = (0f32, 0usize, 0usize);
+    // The gripper logit's error, and the worst tick of any output (the runtime's demo_bundle test
+    // bounds every output, the logit included).
+    let (mut grip_worst, mut worst_any) = (0f32, (0f32, 0usize, 0usize));
     for e in 0..episodes {
         let text = meta
             .get(&format!("ep{e}.instruction"))
@@ -136,6 +164,13 @@ fn main() -> anyhow::Result<()> {
                 worst = worst.max((action[j] - w_t[j]).abs());
             }
             agree += usize::from((action[a - 1] > 0.0) == (w_t[a - 1] > 0.0));
+            grip_worst = grip_worst.max((action[a - 1] - w_t[a - 1]).abs());
+            for j in 0..a {
+                let err = (action[j] - w_t[j]).abs();
+                if err > worst_any.0 {
+                    worst_any = (err, e, t);
+                }
+            }
             ticks += 1;
             let mut fed = action.clone();
             fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
@@ -143,9 +178,12 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!(
-        "{:?} bundle, {episodes} episodes, {ticks} ticks: max abs joint-target error {worst:.3e} rad, gripper agreement {:.1}%",
+        "{:?} bundle, {episodes} episodes, {ticks} ticks: max abs joint-target error {worst:.3e} rad, gripper logit error {grip_worst:.3}, gripper agreement {:.1}%; worst output {:.3} at episode {} tick {}",
         m.precision,
-        100.0 * agree as f32 / ticks.max(1) as f32
+        100.0 * agree as f32 / ticks.max(1) as f32,
+        worst_any.0,
+        worst_any.1,
+        worst_any.2
     );
     Ok(())
 }

@@ -32,7 +32,14 @@ fn main() -> anyhow::Result<()> {
                 ..f
             },
         ),
-        ("encoder fc dynamic int8 only", Forms { encoder_fc: d, ..f }),
+        (
+            "encoder fc dynamic int8 only",
+            Forms {
+                encoder_fc: d,
+                keypoint_fc: d,
+                ..f
+            },
+        ),
         ("scorer dynamic int8 only", Forms { scorer: d, ..f }),
         ("attention dynamic int8 only", Forms { attention: d, ..f }),
         (
@@ -69,6 +76,7 @@ fn main() -> anyhow::Result<()> {
             Forms {
                 conv: ConvForm::Float,
                 encoder_fc: LinearForm::WeightOnly,
+                keypoint_fc: LinearForm::WeightOnly,
                 scorer: LinearForm::WeightOnly,
                 attention: LinearForm::WeightOnly,
                 feed_forward: LinearForm::WeightOnly,

@@ -609,7 +609,14 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let y = g.b.op("Mul", &[&accf, &sn], vec![]);
             g.b.op("Add", &[&y, &bias], vec![])
         }
-        None => g.linear(&x_flat, "encoder.fc", forms.encoder_fc),
+        None => {
+            let form = if keypoints {
+                forms.keypoint_fc
+            } else {
+                forms.encoder_fc
+            };
+            g.linear(&x_flat, "encoder.fc", form)
+        }
     };
     g.b.op_to("Identity", &[&e], &emb_name, vec![]);
     if spec.weighting == Weighting::Equal {

@@ -34,8 +34,12 @@ pub enum ConvForm {
 pub struct Forms {
     /// Image encoder convs.
     pub conv: ConvForm,
-    /// Image encoder fully connected layer.
+    /// Image encoder fully connected layer after a flatten head (its input is the last conv's
+    /// feature map).
     pub encoder_fc: LinearForm,
+    /// Image encoder fully connected layer after a spatial-softmax head (its input is the
+    /// keypoint coordinates, `2·c` values).
+    pub keypoint_fc: LinearForm,
     /// FrameScorer MLP.
     pub scorer: LinearForm,
     /// Attention projections (q, k, v, o, cross v/o).
@@ -57,6 +61,7 @@ impl Forms {
     pub const FP32: Forms = Forms {
         conv: ConvForm::Float,
         encoder_fc: LinearForm::Float,
+        keypoint_fc: LinearForm::Float,
         scorer: LinearForm::Float,
         attention: LinearForm::Float,
         feed_forward: LinearForm::Float,
@@ -70,6 +75,7 @@ impl Forms {
     pub const ALL_INT8: Forms = Forms {
         conv: ConvForm::QLinear,
         encoder_fc: LinearForm::DynamicInt8,
+        keypoint_fc: LinearForm::DynamicInt8,
         scorer: LinearForm::DynamicInt8,
         attention: LinearForm::DynamicInt8,
         feed_forward: LinearForm::DynamicInt8,
@@ -86,7 +92,11 @@ impl Forms {
     /// (on the instruction, which needs no int8 compute). Those compute in f32, and all but the
     /// action layers store their weights in u8 (weight-only): in f32 they made a FiLM keypoint
     /// model's int8 bundle only 2.6× smaller than its fp32 one, the weights being a third of it.
+    /// The keypoint head's fc stays f32 outright (`[2·c, D]`, 32 KB for the demo model): each
+    /// frame embedding is a weighted sum of 64 image coordinates, and u8 weights on them (even
+    /// weight-only) moved the frozen-encoder demo model's gripper logit across 0 near a grasp.
     pub const INT8: Forms = Forms {
+        keypoint_fc: LinearForm::Float,
         scorer: LinearForm::WeightOnly,
         action_io: LinearForm::Float,
         actor_proj: LinearForm::WeightOnly,

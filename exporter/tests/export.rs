@@ -184,6 +184,11 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
         .find(|q| q.tensor == last)
         .unwrap();
     assert_eq!(q.zero_point, vec![128]);
+    // The fc on the keypoint coordinates stays f32 (`Forms::INT8.keypoint_fc`: u8 weights there
+    // moved the demo model's gripper logit across 0); the scorer next to it is stored in u8.
+    let quantised = |t: &str| frame.quantisation.iter().any(|q| q.tensor == t);
+    assert!(quantised("scorer.fc1.weight_quantized"));
+    assert!(!quantised("encoder.fc.weight_quantized"));
 }
 
 #[test]

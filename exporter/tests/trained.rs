@@ -193,12 +193,13 @@ fn reference_reproduces_the_trainers_film_golden() {
 
 #[test]
 fn tiny_film_model_exports_fp32_and_int8_through_their_gates() {
-    // 2.17× measured: at D = 32 the f32 biases, LayerNorms and scales are a larger share than in
-    // the demo-sized model (3.5×); FiLM's γ/β are stored in u8 like the other weights.
+    // 2.04× measured (2.17× before the keypoint head's fc went f32, `Forms::INT8`): at D = 32
+    // the f32 biases, LayerNorms, scales and that fc are a larger share than in the demo-sized
+    // model (3.29×, held to 3 below); FiLM's γ/β are stored in u8 like the other weights.
     exports_both_ways(
         &data("tiny-trained-film"),
         CalibrationSource::Dataset(data("tiny-data")),
-        2.1,
+        2.0,
     );
 }
 

@@ -60,8 +60,11 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 /// joint targets (rad) and the gripper logit alike; measured: 0.372 with the first runs/demo model,
 /// 0.166 with the second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125
 /// rad) and 0.581 with e53 before the exporter gave FiLM's conv outputs per-channel scales and
-/// spread its calibration frames; with them the current model (e53) measures 0.368 (the gripper
-/// logit; joints 0.068 rad), gripper agreement 100 %.
+/// spread its calibration frames; with them e53 measured 0.368 (the gripper logit; joints 0.068
+/// rad). The current model (the frozen-encoder recipe) measured 7.04 with the keypoint head's fc
+/// in u8 (its gripper logit crossed 0 a tick early near a grasp: 0.6 off before it flipped) and
+/// measures 0.277 with that fc in f32 (the gripper logit; joints 0.037 rad), gripper agreement
+/// 100 %.
 /// This test holds the gripper to the exporter's gate and the end-to-end error to twice the
 /// per-graph gate; closed-loop success (dynamind demo vs dynamind-train eval) is the real criterion.
 #[test]
