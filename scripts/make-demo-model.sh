@@ -8,8 +8,10 @@
 # pre-training step 700, whose loss log matched to every printed digit; the whole run was not
 # repeated. The runs/demo of sessions 14 (e53) and 15 (the frozen-encoder recipe) loaded their
 # pre-training from an earlier run of the same pre-training configuration and seed (`fit
-# --pretrained-from`); pre-training draws from its own seeded stream, so the inline path here
-# should give the same bytes, not checked end to end.)
+# --pretrained-from`); pre-training draws from its own seeded stream. Checked 2026-12-21 with a
+# fresh build on a fresh machine: the inline pre-training of seed 0 matches runs/demo's
+# pretrain.csv to 6 digits for 15 steps, then drifts in the 7th digit and ends at read-out loss
+# 0.110 against 0.118, so a rerun is the same recipe but not the same bytes.)
 #
 #   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]      (default RUN_DIR runs/demo-repro;
 #                                                                 runs/demo is committed)
