@@ -10,8 +10,8 @@
 # pre-training from an earlier run of the same pre-training configuration and seed (`fit
 # --pretrained-from`); pre-training draws from its own seeded stream. Checked 2026-12-21 with a
 # fresh build on a fresh machine: the inline pre-training of seed 0 matches runs/demo's
-# pretrain.csv to 6 digits for 15 steps, then drifts in the 7th digit and ends at read-out loss
-# 0.110 against 0.118, so a rerun is the same recipe but not the same bytes.)
+# pretrain.csv to 6 digits for 15 steps, then drifts in the 7th digit and ends at a mean read-out
+# loss (last 50 steps) of 0.115 against 0.118, so a rerun is the same recipe but not the same bytes.)
 #
 #   scripts/make-demo-model.sh [DATA_DIR] [RUN_DIR] [STEPS]      (default RUN_DIR runs/demo-repro;
 #                                                                 runs/demo is committed)
