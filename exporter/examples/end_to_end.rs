@@ -9,27 +9,25 @@ use anyhow::{Context, bail};
 use dynamind_exporter::check;
 use dynamind_exporter::golden::{Case, Value};
 use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{FUSION_EPS, GraphRole, Manifest, Variant};
+use dynamind_firmware_config::model::{FUSION_EPS, GraphEntry, GraphRole, Manifest, Variant};
 use safetensors::SafeTensors;
 use std::collections::{HashMap, VecDeque};
+use std::path::Path;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 2 {
         bail!("usage: end_to_end RUN_DIR BUNDLE_DIR [frame=DIR] [reason=DIR] [act=DIR]");
     }
-    let (run, bundle) = (
-        std::path::Path::new(&args[0]),
-        std::path::Path::new(&args[1]),
-    );
+    let (run, bundle) = (Path::new(&args[0]), Path::new(&args[1]));
     let m = Manifest::read(bundle)?;
     let spec = m.spec.clone();
+    let load = |dir: &Path, g: &GraphEntry| -> anyhow::Result<check::Plan> {
+        Ok(check::load(g.role, &std::fs::read(dir.join(&g.file))?)?)
+    };
     let mut plans = HashMap::new();
     for g in &m.graphs {
-        plans.insert(
-            g.role,
-            check::load(g.role, &std::fs::read(bundle.join(&g.file))?)?,
-        );
+        plans.insert(g.role, load(bundle, g)?);
     }
     for o in &args[2..] {
         let (role, dir) = o.split_once('=').context("override: ROLE=BUNDLE_DIR")?;
@@ -39,19 +37,13 @@ fn main() -> anyhow::Result<()> {
             "act" => GraphRole::Act,
             _ => bail!("override {o}: the role is frame, reason or act"),
         };
-        let other = Manifest::read(std::path::Path::new(dir))?;
+        let other = Manifest::read(Path::new(dir))?;
         let g = other
             .graphs
             .iter()
             .find(|g| g.role == role)
             .with_context(|| format!("{dir} has no {role:?} graph"))?;
-        plans.insert(
-            role,
-            check::load(
-                role,
-                &std::fs::read(std::path::Path::new(dir).join(&g.file))?,
-            )?,
-        );
+        plans.insert(role, load(Path::new(dir), g)?);
         println!("{role:?} graph from {dir} ({:?})", other.precision);
     }
     let bytes = std::fs::read(run.join("golden.safetensors"))?;
@@ -160,17 +152,18 @@ fn main() -> anyhow::Result<()> {
             let action =
                 check::run(&plans[&GraphRole::Act], &spec, GraphRole::Act, &ac_case)?.remove(0);
             let w_t = &want[t * a..(t + 1) * a];
-            for j in 0..a - 1 {
-                worst = worst.max((action[j] - w_t[j]).abs());
-            }
-            agree += usize::from((action[a - 1] > 0.0) == (w_t[a - 1] > 0.0));
-            grip_worst = grip_worst.max((action[a - 1] - w_t[a - 1]).abs());
             for j in 0..a {
                 let err = (action[j] - w_t[j]).abs();
+                if j < a - 1 {
+                    worst = worst.max(err);
+                } else {
+                    grip_worst = grip_worst.max(err);
+                }
                 if err > worst_any.0 {
                     worst_any = (err, e, t);
                 }
             }
+            agree += usize::from((action[a - 1] > 0.0) == (w_t[a - 1] > 0.0));
             ticks += 1;
             let mut fed = action.clone();
             fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
