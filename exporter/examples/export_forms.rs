@@ -23,7 +23,8 @@ fn main() -> anyhow::Result<()> {
             f.conv = match form {
                 "float" => ConvForm::Float,
                 "qlinear" => ConvForm::QLinear,
-                _ => bail!("{o}: conv form is float or qlinear"),
+                "integer" => ConvForm::Integer,
+                _ => bail!("{o}: conv form is float, qlinear or integer"),
             };
             continue;
         }

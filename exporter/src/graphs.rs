@@ -62,6 +62,12 @@ impl Calibration {
     }
 }
 
+/// The u8 image as the first quantised conv input: value v stands for (v − 128)/127.5 (scale
+/// 1/127.5, zero point 128), half a step off the contract's v/127.5 − 1.
+const IMAGE_SCALE: f32 = 1.0 / 127.5;
+const IMAGE_ZERO_POINT: u8 = 128;
+const IMAGE_SHIFT: f32 = 0.5 / 127.5;
+
 /// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
 const SOFTMAX_CLIP: f32 = 80.0;
 
@@ -113,6 +119,35 @@ impl<'a> G<'a> {
             axis: Some(1),
         });
         (self.b.weight_u8(&wname, &[din, dout], wq), scales)
+    }
+
+    /// Quantise conv layer `i`'s weight (`[co, c_in, k, k]`, stored as
+    /// `encoder.convs.{i}.weight_quantized`) to u8 per output channel, record it for the
+    /// manifest and add it to the graph. Returns the node, the scales and the f32 bias; layer 0's
+    /// bias absorbs the half-step shift of the u8 image (value v stands for (v − 128)/127.5, the
+    /// contract's v/127.5 − 1 shifted by half a step; exact away from the zero padding).
+    fn conv_weight_u8(&mut self, i: usize, co: usize, c_in: usize) -> (String, Vec<f32>, Vec<f32>) {
+        let wt = &self.w.get(&format!("encoder.convs.{i}.weight")).data;
+        let bs = &self.w.get(&format!("encoder.convs.{i}.bias")).data;
+        let per = c_in * CONV_KERNEL * CONV_KERNEL;
+        let (wq, scales) = quant::per_row_u8(wt, co, per);
+        let bias: Vec<f32> = (0..co)
+            .map(|o| match i {
+                0 => bs[o] + IMAGE_SHIFT * wt[o * per..(o + 1) * per].iter().sum::<f32>(),
+                _ => bs[o],
+            })
+            .collect();
+        let wname = format!("encoder.convs.{i}.weight_quantized");
+        self.q.push(QuantParam {
+            tensor: wname.clone(),
+            scale: scales.clone(),
+            zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
+            axis: Some(0),
+        });
+        let node = self
+            .b
+            .weight_u8(&wname, &[co, c_in, CONV_KERNEL, CONV_KERNEL], wq);
+        (node, scales, bias)
     }
 
     /// `x [n, din] · W + b` in the given form.
@@ -453,14 +488,11 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             };
         }
         ConvForm::QLinear => {
-            // The u8 image is already the quantised input: value v stands for (v − 128)/127.5,
-            // which is the contract's v/127.5 − 1 shifted by half a step; the bias absorbs the shift
-            // (exact away from the zero padding).
+            // The u8 image is already the quantised input (`IMAGE_SCALE`, `IMAGE_ZERO_POINT`).
             let mut x = image.clone();
             let mut kp_logits: Option<String> = None;
-            let mut x_scale = 1.0f32 / 127.5;
-            let mut x_zp: u8 = 128;
-            let shift = 0.5f32 / 127.5;
+            let mut x_scale = IMAGE_SCALE;
+            let mut x_zp = IMAGE_ZERO_POINT;
             for (i, (&co, &st)) in spec
                 .conv_channels
                 .iter()
@@ -468,10 +500,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 .enumerate()
             {
                 let co = usize::from(co);
-                let wt = &w.get(&format!("encoder.convs.{i}.weight")).data;
-                let bs = &w.get(&format!("encoder.convs.{i}.bias")).data;
-                let per = c_in * CONV_KERNEL * CONV_KERNEL;
-                let (wq, w_scales) = quant::per_row_u8(wt, co, per);
+                let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
                 // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
                 // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
                 // symmetric around 128 instead.
@@ -497,28 +526,14 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     (vec![y], w_scales.clone(), y)
                 };
                 let bias_q: Vec<i32> = (0..co)
-                    .map(|o| {
-                        let mut b = bs[o];
-                        if i == 0 {
-                            b += shift * wt[o * per..(o + 1) * per].iter().sum::<f32>();
-                        }
-                        (b / (x_scale * w_scales[o])).round() as i32
-                    })
+                    .map(|o| (bias[o] / (x_scale * w_scales[o])).round() as i32)
                     .collect();
-                let wname = format!("encoder.convs.{i}.weight_quantized");
-                g.q.push(QuantParam {
-                    tensor: wname.clone(),
-                    scale: w_scales.clone(),
-                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
-                    axis: Some(0),
-                });
                 g.q.push(QuantParam {
                     tensor: format!("encoder.convs.{i}.output"),
                     zero_point: vec![i32::from(y_zp); y_scales.len()],
                     axis: per_channel.then_some(1),
                     scale: y_scales.clone(),
                 });
-                let wn = g.b.weight_u8(&wname, &[co, c_in, 4, 4], wq);
                 g.b.parameters += co as u64; // the bias, stored as i32
                 let bn =
                     g.b.const_i32(&format!("encoder.convs.{i}.bias_quantized"), &[co], &bias_q);
@@ -588,6 +603,78 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     let xz = g.b.const_u8("x_zp", &[], &[0]);
                     x_flat = g.b.op("DequantizeLinear", &[&xr, &xs, &xz], vec![]);
                 }
+            }
+        }
+        ConvForm::Integer => {
+            // Each ConvInteger's exact i32 sums are dequantised in f32 (per output channel:
+            // input scale × weight scale, plus the bias), so FiLM and the ReLU see the conv's
+            // output without a u8 step in between; after the ReLU the map goes back to u8 (zero
+            // point 0, one calibrated scale per layer) for the next conv.
+            let mut x = image.clone();
+            let mut x_scale = IMAGE_SCALE;
+            let mut x_zp = IMAGE_ZERO_POINT;
+            let mut xf = String::new();
+            for (i, (&co, &st)) in spec
+                .conv_channels
+                .iter()
+                .zip(&spec.conv_strides)
+                .enumerate()
+            {
+                let co = usize::from(co);
+                let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
+                let bn =
+                    g.b.weight_f32(&format!("encoder.convs.{i}.bias"), &[1, co, 1, 1], &bias);
+                let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
+                let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+                let acc = g.b.op(
+                    "ConvInteger",
+                    &[&x, &wn, &xz, &wz],
+                    vec![
+                        ("kernel_shape", kernel()),
+                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
+                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
+                    ],
+                );
+                let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
+                let s: Vec<f32> = w_scales.iter().map(|w| w * x_scale).collect();
+                let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
+                let y = g.b.op("Mul", &[&accf, &sn], vec![]);
+                let mut y = g.b.op("Add", &[&y, &bn], vec![]);
+                if let Some(q) = &instruction {
+                    y = g.film(&y, q, i, co);
+                }
+                c_in = co;
+                if keypoints && i == last {
+                    xf = y;
+                    break;
+                }
+                xf = g.b.op("Relu", &[&y], vec![]);
+                // Named as in the QLinearConv chain: the u8 map the next conv reads.
+                let (ranges, tensor) = if instruction.is_some() {
+                    (&cal.film_max, format!("encoder.films.{i}.output"))
+                } else {
+                    (&cal.conv_max, format!("encoder.convs.{i}.output"))
+                };
+                let a_scale = Calibration::layer(ranges, i) / 255.0;
+                g.q.push(QuantParam {
+                    tensor,
+                    scale: vec![a_scale],
+                    zero_point: vec![0],
+                    axis: None,
+                });
+                let an = g.b.const_f32("a_scale", &[], &[a_scale]);
+                let az = g.b.const_u8("a_zp", &[], &[0]);
+                x = g.b.op("QuantizeLinear", &[&xf, &an, &az], vec![]);
+                x_scale = a_scale;
+                x_zp = 0;
+            }
+            if keypoints {
+                x_flat = g.keypoints(&xf);
+            } else if forms.encoder_fc == LinearForm::DynamicInt8 {
+                x_flat = g.b.reshape(&x, &[1, flat]);
+                fc_input_scale = Some(x_scale);
+            } else {
+                x_flat = g.b.reshape(&xf, &[1, flat]);
             }
         }
     }

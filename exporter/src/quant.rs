@@ -27,6 +27,9 @@ pub enum ConvForm {
     Float,
     /// QLinearConv chain on u8 activations with calibrated static scales.
     QLinear,
+    /// ConvInteger chain: each conv's i32 sums dequantised in f32 (bias, FiLM, ReLU in f32),
+    /// then u8 with one calibrated scale per layer into the next conv.
+    Integer,
 }
 
 /// The form of each layer kind in a bundle.
@@ -73,7 +76,7 @@ impl Forms {
 
     /// Every conv and linear layer in int8 compute.
     pub const ALL_INT8: Forms = Forms {
-        conv: ConvForm::QLinear,
+        conv: ConvForm::Integer,
         encoder_fc: LinearForm::DynamicInt8,
         keypoint_fc: LinearForm::DynamicInt8,
         scorer: LinearForm::DynamicInt8,
@@ -85,8 +88,10 @@ impl Forms {
         film: LinearForm::DynamicInt8,
     };
 
-    /// The int8 bundle's forms, chosen by measurement (crate docs): every conv and linear layer
-    /// in int8 compute except the FrameScorer and the layers on the action vector (tiny: 1.3% and
+    /// The int8 bundle's forms, chosen by measurement (crate docs): the convs as a
+    /// `ConvInteger` chain (exact i32 sums dequantised in f32 before FiLM, where the
+    /// `QLinearConv` chain rounded each conv's output to u8 first), every linear layer in int8
+    /// compute except the FrameScorer and the layers on the action vector (tiny: 1.3% and
     /// 0.4% of the weights, more quantiser cost and error than saving), the actor's goal/frame
     /// projections (alone they gave 6.7e-2 of the trained demo's action error) and FiLM's γ/β
     /// (on the instruction, which needs no int8 compute). Those compute in f32, and all but the

@@ -140,7 +140,7 @@ fn int8_bundle_passes_its_gate_uses_integer_ops_and_is_3x_smaller() {
         );
     }
     let frame = std::fs::read(out.join("frame.onnx")).unwrap();
-    assert!(String::from_utf8_lossy(&frame).contains("QLinearConv"));
+    assert!(String::from_utf8_lossy(&frame).contains("ConvInteger"));
     let ratio = fp32.total_bytes() as f64 / int8.total_bytes() as f64;
     // The tiny spec keeps proportionally more f32 (LayerNorms, biases, position tables); the
     // demo-sized spec is checked for the full 3x in `int8_demo_sized_bundle_is_3x_smaller`.
@@ -171,19 +171,29 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
     let b8 = tmp.path().join("b8");
     export(&run, &b8, &opts(Precision::Int8)).unwrap();
     let m = check_bundle_against_golden(&run, &b8, 0.25);
-    // The last conv has no ReLU: its u8 output is centred on zero point 128.
+    // The last conv has no ReLU: the keypoint head reads its dequantised f32 sums, so it has no
+    // u8 output, and the layers before it do (zero point 0: after the ReLU).
     let frame = m
         .graphs
         .iter()
         .find(|g| g.role == GraphRole::Frame)
         .unwrap();
-    let last = format!("encoder.convs.{}.output", spec.conv_channels.len() - 1);
-    let q = frame
-        .quantisation
-        .iter()
-        .find(|q| q.tensor == last)
-        .unwrap();
-    assert_eq!(q.zero_point, vec![128]);
+    let zp = |t: &str| {
+        frame
+            .quantisation
+            .iter()
+            .find(|q| q.tensor == t)
+            .map(|q| q.zero_point.clone())
+    };
+    let last = spec.conv_channels.len() - 1;
+    assert_eq!(zp(&format!("encoder.convs.{last}.output")), None);
+    for i in 0..last {
+        assert_eq!(
+            zp(&format!("encoder.convs.{i}.output")),
+            Some(vec![0]),
+            "conv {i}"
+        );
+    }
     // The fc on the keypoint coordinates stays f32 (`Forms::INT8.keypoint_fc`: u8 weights there
     // moved the demo model's gripper logit across 0); the scorer next to it is stored in u8.
     let quantised = |t: &str| frame.quantisation.iter().any(|q| q.tensor == t);
@@ -259,30 +269,23 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
                 .find(|q| q.tensor == name)
                 .map(|q| q.zero_point[0])
         };
-        assert_eq!(
-            zp("encoder.convs.0.output"),
-            Some(128),
-            "signed before FiLM"
-        );
+        // No u8 step between a conv and its FiLM (the ConvInteger sums go to FiLM in f32); u8
+        // with zero point 0 after FiLM and the ReLU, one scale per layer.
+        for i in 0..spec.conv_channels.len() {
+            assert_eq!(
+                zp(&format!("encoder.convs.{i}.output")),
+                None,
+                "{head:?} conv {i}"
+            );
+        }
         assert_eq!(
             zp("encoder.films.0.output"),
             Some(0),
             "u8 after FiLM and ReLU"
         );
-        // Before FiLM every channel has its own calibrated scale (channel axis 1).
-        for (i, &c) in spec.conv_channels.iter().enumerate() {
-            let conv = quant
-                .iter()
-                .find(|q| q.tensor == format!("encoder.convs.{i}.output"))
-                .unwrap();
-            assert_eq!(conv.axis, Some(1), "{head:?} conv {i}");
-            assert_eq!(conv.scale.len(), usize::from(c), "{head:?} conv {i}");
-            assert!(
-                conv.scale.iter().any(|s| *s != conv.scale[0]),
-                "{head:?} conv {i}: {:?}",
-                conv.scale
-            );
-        }
+        let frame = std::fs::read(b8.join("frame.onnx")).unwrap();
+        let frame = String::from_utf8_lossy(&frame);
+        assert!(frame.contains("ConvInteger") && !frame.contains("QLinearConv"));
         let last = spec.conv_channels.len() - 1;
         let after_last = zp(&format!("encoder.films.{last}.output"));
         match head {
