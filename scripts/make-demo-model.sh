@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
 # (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps with the frame
-# read-outs, the destination one included, then the encoder frozen and 10 000 policy steps)
+# read-outs, the destination one included, then the encoder frozen and 20 000 policy steps)
 # on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
 # run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with
 # runs/demo's (sha256sum). (Checked 2026-12-18 on the previous runs/demo, e49, through
@@ -17,14 +17,16 @@
 #                                                                 runs/demo is committed)
 #
 # The data set (scripts/record-demo-data.sh: 3200 expert episodes, 1.3 GB) is not committed;
-# it is recreated byte for byte in a few seconds. Training takes about 35 min on a 2-core
+# it is recreated byte for byte in a few seconds. Training takes about 45 min on a 2-core
 # machine (release build; measured in parts: pre-training 880 s alone, the frozen encoder's
-# embedding table 117-168 s and 10 000 policy steps 851-1093 s each beside another training).
+# embedding table 117-168 s, 20 000 policy steps 2031-2655 s beside another training, at about
+# 3000 frames/s alone ≈ 1700 s). runs/demo (since session 17) is such a run from scratch
+# (trainer run f20k-s0, `runs/compare-20k/dynamind-s0`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-data/big3200}
 RUN=${2:-runs/demo-repro}
-STEPS=${3:-10000}
+STEPS=${3:-20000}
 
 scripts/record-demo-data.sh "$DATA"
 cargo build --release -p dynamind-trainer --bin dynamind-train

@@ -92,6 +92,10 @@
 //! | | reason | 1.1e-6 | 2.4e-2 | 234 | 550 | 789 | 223 |
 //! | | act | 5.7e-6 | 8.8e-2 (gripper 100%) | 276 | 560 | 792 | 225 |
 //! | | total | | | | | 1848 | 562, 3.29× |
+//! | `runs/demo` since session 17 (the same recipe, 20 000 policy steps; debug build beside three trainings, so no timings), 213 cases, int8 calibrated on `data/big3200`, `ConvInteger` chain (before: `QLinearConv`) | frame | 2.0e-6 | 2.8e-2 (3.7e-2) | | | 267 | 112 (113) |
+//! | | reason | 9.5e-7 | 4.0e-2 | | | 789 | 223 |
+//! | | act | 1.0e-5 | 1.7e-1 (gripper 100%) | | | 792 | 225 |
+//! | | total | | | | | 1848 | 561, 3.29× |
 //! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |

@@ -32,8 +32,8 @@
 //! - **Frozen encoder** (not in the paper, which trains `Φ_im` end to end): the recipe pre-trains
 //!   the encoder on frame read-outs (block, target and destination positions, joints) and then
 //!   freezes it (`encoder_frozen`), so the policy steps read every frame's embedding from a table
-//!   computed once. A step then costs about a seventh, and 10 000 steps fit the budget where
-//!   2500 end-to-end ones did (trainer README, session 15).
+//!   computed once. A step then costs about a seventh, and 20 000 steps fit the budget where
+//!   2500 end-to-end ones did (trainer README, sessions 15–17).
 //! - **Masks**: both transformers are causal and their inputs left-aligned, so the padding masks of
 //!   the graphs only select which output to read; padded slots never reach a valid output.
 #![deny(unsafe_code)]

@@ -241,8 +241,8 @@ impl TrainConfig {
     /// region its first subtask brings it to), then the encoder frozen (its embeddings read from
     /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
     /// weighted 10 in the action loss, the score guard on, and the hybrid goal reaching the
-    /// predicted dynamics after a fifth of the steps. `recipe(10000, 0)` is `runs/demo`'s
-    /// configuration.
+    /// predicted dynamics after a fifth of the steps. `recipe(RECIPE_STEPS, 0)` is
+    /// `runs/demo`'s configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
         c.loss_weights.target_aux = 1.0;
@@ -747,6 +747,11 @@ pub struct LogRow {
     /// scores are short of the floor.
     pub score_guard: f32,
 }
+
+/// The recipe's policy steps, `fit`'s default `--steps`: 20 000 (about 45 min from scratch on
+/// the 2-core build machine; the 10 000 of sessions 15–16 gave lower pick-and-place success over
+/// three seeds, trainer README "20 000 policy steps").
+pub const RECIPE_STEPS: usize = 20_000;
 
 /// CSV header of the loss log.
 pub const CSV_HEADER: &str = "step,lr,p_gt,total,consistency,saliency,dynamics,action_mse,action_bce,frames_per_s,aux,score_guard";
@@ -1303,7 +1308,7 @@ mod tests {
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../runs/demo/config.json");
         let text = std::fs::read_to_string(&path).unwrap();
         let demo: TrainConfig = serde_json::from_str(&text).unwrap();
-        assert_eq!(demo, TrainConfig::recipe(10000, 0));
+        assert_eq!(demo, TrainConfig::recipe(RECIPE_STEPS, 0));
         assert_eq!(demo.spec, ModelSpec::demo());
     }
 

@@ -12,7 +12,7 @@ use dynamind_trainer::files::{
 use dynamind_trainer::infer::Stepper;
 use dynamind_trainer::losses::SeqReduce;
 use dynamind_trainer::train::{
-    CHECKPOINT_DIR, CSV_HEADER, LogRow, PretrainKey, TrainConfig, Trainer,
+    CHECKPOINT_DIR, CSV_HEADER, LogRow, PretrainKey, RECIPE_STEPS, TrainConfig, Trainer,
 };
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -68,7 +68,7 @@ pub struct FitArgs {
     #[arg(long)]
     out: PathBuf,
     /// Optimiser steps (policy steps; encoder pre-training comes before them).
-    #[arg(long, default_value_t = 10000)]
+    #[arg(long, default_value_t = RECIPE_STEPS)]
     steps: usize,
     /// Seed of initialisation and sampling.
     #[arg(long, default_value_t = 0)]
@@ -641,13 +641,13 @@ mod tests {
     fn without_a_config_file_fit_trains_the_recipe_exactly() {
         // fit used to override the recipe's hybrid decay (steps / 5) with steps / 2 when no
         // --config was given, so what it trained was not `TrainConfig::recipe`.
-        assert_eq!(config(&[]), TrainConfig::recipe(10000, 0));
+        assert_eq!(config(&[]), TrainConfig::recipe(RECIPE_STEPS, 0));
         assert_eq!(
             config(&["--steps", "700", "--seed", "3"]),
             TrainConfig::recipe(700, 3)
         );
         // A flag still overrides its field, and only that field.
-        let mut want = TrainConfig::recipe(10000, 0);
+        let mut want = TrainConfig::recipe(RECIPE_STEPS, 0);
         want.hybrid.decay_steps = 900;
         assert_eq!(config(&["--hybrid-decay-steps", "900"]), want);
     }
@@ -655,7 +655,7 @@ mod tests {
     #[test]
     fn encoder_frozen_sets_the_gradient_scale_to_zero_and_refuses_another() {
         // The recipe is frozen; an older end-to-end configuration is frozen by the flag.
-        assert!(TrainConfig::recipe(10000, 0).encoder_frozen);
+        assert!(TrainConfig::recipe(RECIPE_STEPS, 0).encoder_frozen);
         let old = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../runs/compare-dest/dynamind-s0/config.json"
