@@ -18,6 +18,14 @@ fn main() -> anyhow::Result<()> {
         ("int8 default", Forms::INT8),
         ("all int8", Forms::ALL_INT8),
         (
+            "conv ConvInteger + fc static MMI",
+            Forms {
+                conv: ConvForm::Integer,
+                encoder_fc: d,
+                ..f
+            },
+        ),
+        (
             "conv QLinearConv + fc static MMI",
             Forms {
                 conv: ConvForm::QLinear,

@@ -150,6 +150,20 @@ impl<'a> G<'a> {
         (node, scales, bias)
     }
 
+    /// `x` (f32, ≥ 0: after a ReLU) to u8 with zero point 0 and `scale`, recorded as `tensor`
+    /// for the manifest: the input of the next integer conv.
+    fn quantize_relu_u8(&mut self, x: &str, tensor: String, scale: f32) -> String {
+        self.q.push(QuantParam {
+            tensor,
+            scale: vec![scale],
+            zero_point: vec![0],
+            axis: None,
+        });
+        let s = self.b.const_f32("a_scale", &[], &[scale]);
+        let z = self.b.const_u8("a_zp", &[], &[0]);
+        self.b.op("QuantizeLinear", &[x, &s, &z], vec![])
+    }
+
     /// `x [n, din] · W + b` in the given form.
     fn linear(&mut self, x: &str, name: &str, form: LinearForm) -> String {
         self.linear_after(x, name, form, None)
@@ -433,7 +447,21 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
     let image = g.b.input(&inputs[0]);
     let instruction = spec.encoder_film.then(|| g.b.input(&inputs[1]));
     let mut c_in = 3usize;
-    let kernel = || Attr::Ints(vec![CONV_KERNEL as i64; 2]);
+    // (layer, output channels, stride) of each conv.
+    let layers = || {
+        spec.conv_channels
+            .iter()
+            .map(|&c| usize::from(c))
+            .zip(spec.conv_strides.iter().copied())
+            .enumerate()
+    };
+    let conv_attrs = |stride: u8| {
+        vec![
+            ("kernel_shape", Attr::Ints(vec![CONV_KERNEL as i64; 2])),
+            ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
+            ("strides", Attr::Ints(vec![i64::from(stride); 2])),
+        ]
+    };
     let flat = spec.conv_flat_dim() as i64;
     let keypoints = spec.encoder_head == EncoderHead::SpatialSoftmax;
     let last = spec.conv_channels.len() - 1;
@@ -447,13 +475,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let one = g.b.const_f32("one", &[], &[1.0]);
             let x = g.b.op("Div", &[&x, &s], vec![]);
             let mut x = g.b.op("Sub", &[&x, &one], vec![]);
-            for (i, (&co, &st)) in spec
-                .conv_channels
-                .iter()
-                .zip(&spec.conv_strides)
-                .enumerate()
-            {
-                let co = usize::from(co);
+            for (i, (co, st)) in layers() {
                 let wt = &w.get(&format!("encoder.convs.{i}.weight")).data;
                 let wn =
                     g.b.weight_f32(&format!("encoder.convs.{i}.weight"), &[co, c_in, 4, 4], wt);
@@ -462,15 +484,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     &[co],
                     &w.get(&format!("encoder.convs.{i}.bias")).data,
                 );
-                let mut y = g.b.op(
-                    "Conv",
-                    &[&x, &wn, &bn],
-                    vec![
-                        ("kernel_shape", kernel()),
-                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
-                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
-                    ],
-                );
+                let mut y = g.b.op("Conv", &[&x, &wn, &bn], conv_attrs(st));
                 if let Some(q) = &instruction {
                     y = g.film(&y, q, i, co);
                 }
@@ -493,13 +507,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let mut kp_logits: Option<String> = None;
             let mut x_scale = IMAGE_SCALE;
             let mut x_zp = IMAGE_ZERO_POINT;
-            for (i, (&co, &st)) in spec
-                .conv_channels
-                .iter()
-                .zip(&spec.conv_strides)
-                .enumerate()
-            {
-                let co = usize::from(co);
+            for (i, (co, st)) in layers() {
                 let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
                 // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
                 // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
@@ -546,11 +554,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 x = g.b.op(
                     "QLinearConv",
                     &[&x, &xs, &xz, &wn, &ws, &wz, &ys, &yz, &bn],
-                    vec![
-                        ("kernel_shape", kernel()),
-                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
-                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
-                    ],
+                    conv_attrs(st),
                 );
                 x_scale = op_y_scale;
                 x_zp = y_zp;
@@ -569,15 +573,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     } else {
                         let xf = g.b.op("Relu", &[&xf], vec![]);
                         let f_scale = Calibration::layer(&cal.film_max, i) / 255.0;
-                        g.q.push(QuantParam {
-                            tensor: format!("encoder.films.{i}.output"),
-                            scale: vec![f_scale],
-                            zero_point: vec![0],
-                            axis: None,
-                        });
-                        let fs = g.b.const_f32("film_scale", &[], &[f_scale]);
-                        let fz = g.b.const_u8("film_zp", &[], &[0]);
-                        x = g.b.op("QuantizeLinear", &[&xf, &fs, &fz], vec![]);
+                        x = g.quantize_relu_u8(&xf, format!("encoder.films.{i}.output"), f_scale);
                         x_scale = f_scale;
                         x_zp = 0;
                     }
@@ -614,27 +610,13 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let mut x_scale = IMAGE_SCALE;
             let mut x_zp = IMAGE_ZERO_POINT;
             let mut xf = String::new();
-            for (i, (&co, &st)) in spec
-                .conv_channels
-                .iter()
-                .zip(&spec.conv_strides)
-                .enumerate()
-            {
-                let co = usize::from(co);
+            for (i, (co, st)) in layers() {
                 let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
                 let bn =
                     g.b.weight_f32(&format!("encoder.convs.{i}.bias"), &[1, co, 1, 1], &bias);
                 let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
                 let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
-                let acc = g.b.op(
-                    "ConvInteger",
-                    &[&x, &wn, &xz, &wz],
-                    vec![
-                        ("kernel_shape", kernel()),
-                        ("pads", Attr::Ints(vec![CONV_PADDING as i64; 4])),
-                        ("strides", Attr::Ints(vec![i64::from(st); 2])),
-                    ],
-                );
+                let acc = g.b.op("ConvInteger", &[&x, &wn, &xz, &wz], conv_attrs(st));
                 let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
                 let s: Vec<f32> = w_scales.iter().map(|w| w * x_scale).collect();
                 let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
@@ -656,15 +638,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                     (&cal.conv_max, format!("encoder.convs.{i}.output"))
                 };
                 let a_scale = Calibration::layer(ranges, i) / 255.0;
-                g.q.push(QuantParam {
-                    tensor,
-                    scale: vec![a_scale],
-                    zero_point: vec![0],
-                    axis: None,
-                });
-                let an = g.b.const_f32("a_scale", &[], &[a_scale]);
-                let az = g.b.const_u8("a_zp", &[], &[0]);
-                x = g.b.op("QuantizeLinear", &[&xf, &an, &az], vec![]);
+                x = g.quantize_relu_u8(&xf, tensor, a_scale);
                 x_scale = a_scale;
                 x_zp = 0;
             }
