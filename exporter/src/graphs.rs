@@ -62,10 +62,13 @@ impl Calibration {
     }
 }
 
-/// The u8 image as the first quantised conv input: value v stands for (v − 128)/127.5 (scale
-/// 1/127.5, zero point 128), half a step off the contract's v/127.5 − 1.
+/// The u8 image is the first quantised conv input as it is: value v stands for
+/// (v − IMAGE_ZERO_POINT)·IMAGE_SCALE = (v − 128)/127.5, half a step off the contract's
+/// v/127.5 − 1.
 const IMAGE_SCALE: f32 = 1.0 / 127.5;
+/// Zero point of the u8 image as a quantised input.
 const IMAGE_ZERO_POINT: u8 = 128;
+/// The half step the first conv's bias absorbs: contract value − quantised value.
 const IMAGE_SHIFT: f32 = 0.5 / 127.5;
 
 /// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.

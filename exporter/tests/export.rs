@@ -4,6 +4,7 @@ use dynamind_exporter::fixture::{
     random_run, random_weights, tiny_spec, write_safetensors, write_weights,
 };
 use dynamind_exporter::golden::{self, Value};
+use dynamind_exporter::quant::{ConvForm, Forms};
 use dynamind_exporter::weights::{GOLDEN_FILE, MODEL_FILE, SPEC_FILE};
 use dynamind_exporter::{CalibrationSource, ExportError, ExportOptions, check, export};
 use dynamind_firmware_config::model::{
@@ -293,6 +294,47 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
             // Keypoints read the last layer's FiLM output in f32.
             EncoderHead::SpatialSoftmax => assert_eq!(after_last, None),
         }
+    }
+}
+
+#[test]
+fn the_qlinearconv_form_kept_for_measurement_still_scales_each_channel_before_film() {
+    // `ConvForm::QLinear` (the int8 convs before session 17) stays selectable for the export_forms
+    // example; it must still pass the gate, and give each conv output its own scale per channel
+    // (FiLM re-scales each one), signed around 128 since FiLM comes before the ReLU.
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        encoder_film: true,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 12);
+    let b8 = tmp.path().join("b8");
+    let o = ExportOptions {
+        forms: Some(Forms {
+            conv: ConvForm::QLinear,
+            ..Forms::INT8
+        }),
+        ..opts(Precision::Int8)
+    };
+    export(&run, &b8, &o).unwrap();
+    let m = check_bundle_against_golden(&run, &b8, 0.25);
+    let frame =
+        String::from_utf8_lossy(&std::fs::read(b8.join("frame.onnx")).unwrap()).into_owned();
+    assert!(frame.contains("QLinearConv") && !frame.contains("ConvInteger"));
+    for (i, &c) in spec.conv_channels.iter().enumerate() {
+        let conv = m.graphs[0]
+            .quantisation
+            .iter()
+            .find(|q| q.tensor == format!("encoder.convs.{i}.output"))
+            .unwrap();
+        assert_eq!(conv.axis, Some(1), "conv {i}");
+        assert_eq!(conv.zero_point[0], 128, "conv {i}");
+        assert_eq!(conv.scale.len(), usize::from(c), "conv {i}");
+        assert!(
+            conv.scale.iter().any(|s| *s != conv.scale[0]),
+            "conv {i}: {:?}",
+            conv.scale
+        );
     }
 }
 
