@@ -8,7 +8,7 @@ use dynamind_exporter::quant::{ConvForm, Forms};
 use dynamind_exporter::weights::{GOLDEN_FILE, MODEL_FILE, SPEC_FILE};
 use dynamind_exporter::{CalibrationSource, ExportError, ExportOptions, check, export};
 use dynamind_firmware_config::model::{
-    EncoderHead, GraphRole, Manifest, ModelSpec, Precision, Variant,
+    EncoderHead, GraphEntry, GraphRole, Manifest, ModelSpec, Precision, QuantParam, Variant,
 };
 use sha2::{Digest, Sha256};
 use std::path::Path;
@@ -26,6 +26,11 @@ fn run_dir(tmp: &Path, spec: &ModelSpec, seed: u64) -> std::path::PathBuf {
     let run = tmp.join("runs").join("tiny");
     random_run(&run, spec, seed).unwrap();
     run
+}
+
+/// The quantisation parameters the manifest records for `tensor` of graph `g`.
+fn quant<'a>(g: &'a GraphEntry, tensor: &str) -> Option<&'a QuantParam> {
+    g.quantisation.iter().find(|q| q.tensor == tensor)
 }
 
 /// Load each bundle graph from disk in tract and compare every golden case independently of
@@ -179,13 +184,7 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
         .iter()
         .find(|g| g.role == GraphRole::Frame)
         .unwrap();
-    let zp = |t: &str| {
-        frame
-            .quantisation
-            .iter()
-            .find(|q| q.tensor == t)
-            .map(|q| q.zero_point.clone())
-    };
+    let zp = |t: &str| quant(frame, t).map(|q| q.zero_point.clone());
     let last = spec.conv_channels.len() - 1;
     assert_eq!(zp(&format!("encoder.convs.{last}.output")), None);
     for i in 0..last {
@@ -197,7 +196,7 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
     }
     // The fc on the keypoint coordinates stays f32 (`Forms::INT8.keypoint_fc`: u8 weights there
     // moved the demo model's gripper logit across 0); the scorer next to it is stored in u8.
-    let quantised = |t: &str| frame.quantisation.iter().any(|q| q.tensor == t);
+    let quantised = |t: &str| quant(frame, t).is_some();
     assert!(quantised("scorer.fc1.weight_quantized"));
     assert!(!quantised("encoder.fc.weight_quantized"));
 }
@@ -263,13 +262,7 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
         let b8 = tmp.path().join("b8");
         export(&run, &b8, &opts(Precision::Int8)).unwrap();
         let m = check_bundle_against_golden(&run, &b8, 0.25);
-        let quant = &m.graphs[0].quantisation;
-        let zp = |name: &str| {
-            quant
-                .iter()
-                .find(|q| q.tensor == name)
-                .map(|q| q.zero_point[0])
-        };
+        let zp = |name: &str| quant(&m.graphs[0], name).map(|q| q.zero_point[0]);
         // No u8 step between a conv and its FiLM (the ConvInteger sums go to FiLM in f32); u8
         // with zero point 0 after FiLM and the ReLU, one scale per layer.
         for i in 0..spec.conv_channels.len() {
@@ -322,11 +315,7 @@ fn the_qlinearconv_form_kept_for_measurement_still_scales_each_channel_before_fi
         String::from_utf8_lossy(&std::fs::read(b8.join("frame.onnx")).unwrap()).into_owned();
     assert!(frame.contains("QLinearConv") && !frame.contains("ConvInteger"));
     for (i, &c) in spec.conv_channels.iter().enumerate() {
-        let conv = m.graphs[0]
-            .quantisation
-            .iter()
-            .find(|q| q.tensor == format!("encoder.convs.{i}.output"))
-            .unwrap();
+        let conv = quant(&m.graphs[0], &format!("encoder.convs.{i}.output")).unwrap();
         assert_eq!(conv.axis, Some(1), "conv {i}");
         assert_eq!(conv.zero_point[0], 128, "conv {i}");
         assert_eq!(conv.scale.len(), usize::from(c), "conv {i}");
@@ -792,10 +781,7 @@ fn a_film_model_calibrates_with_each_episodes_instruction() {
         let data = tmp.path().join(instruction.replace(' ', "_"));
         write_dataset_with(&data, 32, 32, 5, Some(instruction));
         let r = export(&run, &tmp.path().join("b8"), &o(&data)).unwrap();
-        r.manifest.graphs[0]
-            .quantisation
-            .iter()
-            .find(|q| q.tensor == "encoder.films.0.output")
+        quant(&r.manifest.graphs[0], "encoder.films.0.output")
             .unwrap()
             .scale[0]
     };
@@ -815,11 +801,7 @@ fn int8_calibrates_on_a_data_set_and_refuses_one_of_the_wrong_image_size() {
         ..opts(Precision::Int8)
     };
     let r = export(&run, &tmp.path().join("b8"), &o).unwrap();
-    let conv_out = r.manifest.graphs[0]
-        .quantisation
-        .iter()
-        .find(|q| q.tensor == "encoder.convs.0.output")
-        .unwrap();
+    let conv_out = quant(&r.manifest.graphs[0], "encoder.convs.0.output").unwrap();
     assert!(conv_out.scale[0] > 0.0 && conv_out.scale[0].is_finite());
     let wrong = tmp.path().join("wrong");
     write_dataset(&wrong, 64, 64, 2);
