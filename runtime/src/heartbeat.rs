@@ -10,6 +10,8 @@
 //! sends one `DeadlineMissed` fault (detail = ms since the last progress) and goes silent, so the arm
 //! holds on heartbeat loss just as if the whole process had hung; it beats again as soon as the loop
 //! moves. A heartbeat thread that kept beating while the loop hangs would hide the fault from the arm.
+//! For the same reason a beat is decided again, not sent, when the thread was held up for more than
+//! a period after deciding it (the process stopped and continued): that claim of life is stale.
 //!
 //! The thread sends through its own handle on the loop's bus ([`crate::can::shared::SharedBus`]),
 //! so when that bus is wrapped in the candump [`crate::can::recorder::Recorder`] every heartbeat
@@ -217,6 +219,13 @@ pub fn run(
         }
         let now_us = clock.now_us();
         let frame = match liveness.observe(now_us, status.progress()) {
+            // A heartbeat claims the loop is alive now. A thread held up since it decided (the
+            // process stopped and continued, a descheduled vCPU) would send a stale claim after
+            // the arm's timeout, for a loop that may not have moved: decide again at once instead.
+            Beat::Send if clock.now_us() > now_us + period_us => {
+                next_us = clock.now_us();
+                continue;
+            }
             Beat::Send => heartbeat_frame(cfg, status, status.state()),
             Beat::Stalled(quiet_us) => {
                 status.stalls.fetch_add(1, Ordering::Relaxed);
@@ -292,16 +301,27 @@ mod tests {
 
     /// Simulated time for the real thread body: `on_sleep` plays the loop; a sleep past
     /// `until_us` sets the stop flag.
+    ///
+    /// `freeze: Some((at, for))`: the first time the thread reads the clock at or after `at`, the
+    /// whole process stops for `for` µs right after that read (SIGSTOP between decision and send).
     struct Scripted {
         clock: SimClock,
         until_us: u64,
         stop: std::sync::Arc<AtomicBool>,
         on_sleep: Box<dyn FnMut(u64)>,
+        freeze: Option<(u64, u64)>,
     }
 
     impl Clock for Scripted {
         fn now_us(&mut self) -> u64 {
-            self.clock.get()
+            let t = self.clock.get();
+            if let Some((at, us)) = self.freeze
+                && t >= at
+            {
+                self.freeze = None;
+                self.clock.advance(us);
+            }
+            t
         }
         fn sleep_until_us(&mut self, t_us: u64) {
             self.clock.sleep_until_us(t_us);
@@ -336,6 +356,7 @@ mod tests {
                     st.mark_progress();
                 }
             }),
+            freeze: None,
         };
         run(&cfg, &status, &mut ours, &mut clock, &stop);
         let mut beats = Vec::new();
@@ -357,5 +378,78 @@ mod tests {
         let estopped = beats.iter().filter(|s| **s == NodeState::EStopped).count();
         assert_eq!((running, estopped), (17, 11), "{beats:?}");
         assert_eq!(status.beats(), beats.len() as u64);
+    }
+
+    /// A bus that stamps each sent frame with the simulated time.
+    struct Stamped {
+        clock: SimClock,
+        sent: Vec<(u64, Frame)>,
+    }
+
+    impl Bus for Stamped {
+        fn send(&mut self, frame: &Frame) -> Result<(), crate::can::BusError> {
+            self.sent.push((self.clock.get(), *frame));
+            Ok(())
+        }
+        fn recv(&mut self) -> Result<Option<Frame>, crate::can::BusError> {
+            Ok(None)
+        }
+    }
+
+    #[test]
+    fn a_beat_decided_before_the_process_stopped_is_not_sent_after_it_continues() {
+        // The loop progresses every 50 ms until 500 ms; the process stops for 1.5 s right after
+        // the thread decided the 550 ms beat; after the continue the loop needs until 2300 ms to
+        // move again (its tick was cut in two). The arm must see one gap, not a stale beat at
+        // 2050 ms that splits it in two.
+        let cfg = dynamind_sim::default_config();
+        let status = std::sync::Arc::new(LoopStatus::new());
+        status.publish(NodeState::Running);
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let st = std::sync::Arc::clone(&status);
+        let sim = SimClock::new();
+        let mut bus = Stamped {
+            clock: sim.clone(),
+            sent: Vec::new(),
+        };
+        let mut clock = Scripted {
+            clock: sim,
+            until_us: 3_000_000,
+            stop: std::sync::Arc::clone(&stop),
+            on_sleep: Box::new(move |t| {
+                if (t <= 500_000 || t >= 2_300_000) && t % 50_000 == 0 {
+                    st.mark_progress();
+                }
+            }),
+            freeze: Some((550_000, 1_500_000)),
+        };
+        run(&cfg, &status, &mut bus, &mut clock, &stop);
+        let decoded = |f: &Frame| Message::decode(&cfg, f.raw_id(), f.is_extended(), f.data());
+        let beats: Vec<u64> = bus
+            .sent
+            .iter()
+            .filter(|(_, f)| matches!(decoded(f), Ok(Message::ControllerHeartbeat(_))))
+            .map(|(t, _)| *t)
+            .collect();
+        let stalls: Vec<(u64, u32)> = bus
+            .sent
+            .iter()
+            .filter_map(|(t, f)| match decoded(f) {
+                Ok(Message::Fault(fr)) if fr.code == FaultCode::DeadlineMissed => {
+                    Some((*t, fr.detail))
+                }
+                _ => None,
+            })
+            .collect();
+        let timeout_us = u64::from(cfg.control.heartbeat_timeout_ms) * 1000;
+        let gaps: Vec<(u64, u64)> = beats
+            .windows(2)
+            .filter(|w| w[1] - w[0] > timeout_us)
+            .map(|w| (w[0], w[1]))
+            .collect();
+        assert_eq!(gaps, vec![(500_000, 2_300_000)], "beats at {beats:?}");
+        // The stall is reported once, at the continue: 1.55 s after the last progress (500 ms).
+        assert_eq!(stalls, vec![(2_050_000, 1550)]);
+        assert_eq!(status.stalls(), 1);
     }
 }
