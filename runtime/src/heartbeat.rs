@@ -424,23 +424,16 @@ mod tests {
             freeze: Some((550_000, 1_500_000)),
         };
         run(&cfg, &status, &mut bus, &mut clock, &stop);
-        let decoded = |f: &Frame| Message::decode(&cfg, f.raw_id(), f.is_extended(), f.data());
-        let beats: Vec<u64> = bus
-            .sent
-            .iter()
-            .filter(|(_, f)| matches!(decoded(f), Ok(Message::ControllerHeartbeat(_))))
-            .map(|(t, _)| *t)
-            .collect();
-        let stalls: Vec<(u64, u32)> = bus
-            .sent
-            .iter()
-            .filter_map(|(t, f)| match decoded(f) {
+        let (mut beats, mut stalls) = (Vec::new(), Vec::new());
+        for (t, f) in &bus.sent {
+            match Message::decode(&cfg, f.raw_id(), f.is_extended(), f.data()) {
+                Ok(Message::ControllerHeartbeat(_)) => beats.push(*t),
                 Ok(Message::Fault(fr)) if fr.code == FaultCode::DeadlineMissed => {
-                    Some((*t, fr.detail))
+                    stalls.push((*t, fr.detail))
                 }
-                _ => None,
-            })
-            .collect();
+                _ => {}
+            }
+        }
         let timeout_us = u64::from(cfg.control.heartbeat_timeout_ms) * 1000;
         let gaps: Vec<(u64, u64)> = beats
             .windows(2)
