@@ -1,5 +1,6 @@
 //! The per-tick hot path of the sim allocates nothing: expert action, world step, camera render
-//! and a firmware tick with its frame handling (counted with a wrapping global allocator).
+//! and a firmware tick with its frame handling (counted with a wrapping global allocator, on the
+//! test's own thread only: the test harness's other threads allocate when they please).
 
 use dynamind_firmware_config::protocol::{
     HeartbeatRepr, JointCommandRepr, MAX_PAYLOAD, Message, NodeState,
@@ -10,22 +11,39 @@ use dynamind_sim::firmware::Firmware;
 use dynamind_sim::tasks::Task;
 use dynamind_sim::world::World;
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    /// Set only on the thread being measured.
+    static ON: Cell<bool> = const { Cell::new(false) };
+}
+
+fn note() {
+    // `try_with` so an allocation during thread teardown never panics.
+    if ON.try_with(Cell::get).unwrap_or(false) {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 // SAFETY: forwards to the system allocator; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        note();
         unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        unsafe { System.alloc_zeroed(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        note();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -79,9 +97,11 @@ fn a_tick_of_expert_world_camera_and_firmware_allocates_nothing() {
         tick(t, &mut world, &mut fw_world);
     }
     let before = ALLOCS.load(Ordering::Relaxed);
+    ON.with(|c| c.set(true));
     for t in 5..60 {
         tick(t, &mut world, &mut fw_world);
     }
+    ON.with(|c| c.set(false));
     let allocs = ALLOCS.load(Ordering::Relaxed) - before;
     assert_eq!(allocs, 0, "allocations in 55 ticks");
     assert!(
