@@ -222,11 +222,14 @@ pub fn run(
             // A heartbeat claims the loop is alive now. A thread held up since it decided (the
             // process stopped and continued, a descheduled vCPU) would send a stale claim after
             // the arm's timeout, for a loop that may not have moved: decide again at once instead.
-            Beat::Send if clock.now_us() > now_us + period_us => {
-                next_us = clock.now_us();
-                continue;
+            Beat::Send => {
+                let send_us = clock.now_us();
+                if send_us > now_us + period_us {
+                    next_us = send_us;
+                    continue;
+                }
+                heartbeat_frame(cfg, status, status.state())
             }
-            Beat::Send => heartbeat_frame(cfg, status, status.state()),
             Beat::Stalled(quiet_us) => {
                 status.stalls.fetch_add(1, Ordering::Relaxed);
                 frame_for(
