@@ -159,6 +159,10 @@ pub struct TrainConfig {
     /// Frames per encoder pre-training step.
     #[serde(default = "default_pretrain_frames")]
     pub encoder_pretrain_frames: usize,
+    /// Learning rate of the encoder pre-training (constant; its own AdamW). `None` (absent in
+    /// configurations written before it existed) = `lr`, the policy's peak rate.
+    #[serde(default)]
+    pub encoder_pretrain_lr: Option<f64>,
     /// Weight of the action loss on ticks of an episode's first window (the ticks where only
     /// the instruction and the layout say where to go) relative to every other tick's 1.
     #[serde(default = "one")]
@@ -229,6 +233,7 @@ impl TrainConfig {
             encoder_grad_scale: 1.0,
             encoder_pretrain_steps: 0,
             encoder_pretrain_frames: default_pretrain_frames(),
+            encoder_pretrain_lr: None,
             first_window_action_weight: 1.0,
             encoder_frozen: false,
         }
@@ -278,6 +283,13 @@ impl TrainConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(format!("lr = {}: must be positive and finite", self.lr));
+        }
+        if let Some(lr) = self.encoder_pretrain_lr {
+            if !(lr > 0.0 && lr.is_finite()) {
+                return Err(format!(
+                    "encoder_pretrain_lr = {lr}: must be positive and finite"
+                ));
+            }
         }
         let lw = &self.loss_weights;
         for (name, x) in [
@@ -329,6 +341,11 @@ impl TrainConfig {
             return Err("encoder_pretrain_frames = 0: must be positive".into());
         }
         Ok(())
+    }
+
+    /// Learning rate of the encoder pre-training: `encoder_pretrain_lr`, else `lr`.
+    pub fn pretrain_lr(&self) -> f64 {
+        self.encoder_pretrain_lr.unwrap_or(self.lr)
     }
 
     /// Learning rate at `step`: linear warm-up, then cosine decay to a tenth.
@@ -862,7 +879,8 @@ impl Trainer {
     }
 
     /// Train the encoder and the frame read-outs alone (`TrainConfig::encoder_pretrain_steps`
-    /// steps of `encoder_pretrain_frames` random single frames, constant `lr`, its own AdamW and
+    /// steps of `encoder_pretrain_frames` random single frames, constant
+    /// [`TrainConfig::pretrain_lr`], its own AdamW and
     /// sampling stream so the policy steps that follow draw the same batches as without it).
     /// Calls `on_step(step, loss)` after each step. A fresh run calls this before its first step.
     pub fn pretrain_encoder(&mut self, episodes: &[Episode], mut on_step: impl FnMut(usize, f32)) {
@@ -890,7 +908,7 @@ impl Trainer {
             let loss = frame_aux_loss(aux, e, f.truth(), &valid, &cfg.loss_weights, &self.device);
             let value = scalar(&loss);
             let grads = GradientsParams::from_grads(loss.backward(), &net);
-            self.net = Some(optim.step(cfg.lr, net, grads));
+            self.net = Some(optim.step(cfg.pretrain_lr(), net, grads));
             on_step(step, value);
         }
     }
@@ -1217,7 +1235,7 @@ impl PretrainKey {
             steps: cfg.encoder_pretrain_steps,
             batch_frames: cfg.encoder_pretrain_frames,
             optimiser: [
-                cfg.lr,
+                cfg.pretrain_lr(),
                 f64::from(cfg.weight_decay),
                 f64::from(cfg.grad_clip),
             ],
@@ -1558,6 +1576,43 @@ mod tests {
     }
 
     #[test]
+    fn encoder_pretraining_runs_at_its_own_rate_and_its_key_records_that_rate() {
+        let _serial = crate::serial_test();
+        let (mut cfg, eps) = tiny_run(1);
+        cfg.encoder_pretrain_steps = 5;
+        cfg.encoder_pretrain_frames = 16;
+        cfg.loss_weights.joints_aux = 1.0;
+        let pretrained = |lr: f64, pretrain_lr: Option<f64>| {
+            let mut c = cfg.clone();
+            c.lr = lr;
+            c.encoder_pretrain_lr = pretrain_lr;
+            c.validate().unwrap();
+            let key = PretrainKey::new(&c, "synthetic", &eps);
+            let mut tr = Trainer::new(c, &eps);
+            tr.pretrain_encoder(&eps, |_, _| {});
+            (probe(&tr, &eps).0, serde_json::to_value(key).unwrap())
+        };
+        // Unset, the pre-training follows `lr` (what configurations before the field meant).
+        let follows = pretrained(1e-3, None);
+        let own = pretrained(5e-3, Some(1e-3));
+        let faster = pretrained(1e-3, Some(5e-3));
+        assert_eq!(
+            own, follows,
+            "the policy's rate does not reach the pre-training"
+        );
+        assert_ne!(faster.0, follows.0, "the pre-training's rate does");
+        assert_eq!(faster.1["optimiser"][0], 5e-3, "{}", faster.1);
+        assert_ne!(faster.1, follows.1);
+        for bad in [0.0, -1e-3, f64::NAN] {
+            cfg.encoder_pretrain_lr = Some(bad);
+            assert!(
+                cfg.validate().unwrap_err().contains("encoder_pretrain_lr"),
+                "{bad}"
+            );
+        }
+    }
+
+    #[test]
     fn a_run_started_from_a_shared_pretraining_continues_as_if_it_had_pretrained_itself() {
         let _serial = crate::serial_test();
         let (mut cfg, eps) = tiny_run(3);
@@ -1760,9 +1815,10 @@ mod tests {
                 old.loss_weights.joints_aux,
                 old.first_window_action_weight,
                 old.loss_weights.frame_target_aux,
-                old.spec.encoder_film
+                old.spec.encoder_film,
+                old.pretrain_lr()
             ),
-            (1.0, 0, 0.0, 1.0, 0.0, false)
+            (1.0, 0, 0.0, 1.0, 0.0, false, old.lr)
         );
     }
 }

@@ -115,9 +115,13 @@ pub struct FitArgs {
     /// Frames per training segment (multiple of C, at most C·K).
     #[arg(long)]
     segment_frames: Option<usize>,
-    /// Peak learning rate.
+    /// Peak learning rate of the policy steps; also the encoder pre-training's unless
+    /// --encoder-pretrain-lr or the configuration sets that one.
     #[arg(long)]
     lr: Option<f64>,
+    /// Learning rate of the encoder pre-training (constant).
+    #[arg(long)]
+    encoder_pretrain_lr: Option<f64>,
     /// Detach the dynamics before the reasoner (paper §3.1) instead of end-to-end (appendix C.1).
     #[arg(long)]
     detach_dynamics: bool,
@@ -323,6 +327,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(n) = a.encoder_pretrain_steps {
         cfg.encoder_pretrain_steps = n;
+    }
+    if let Some(x) = a.encoder_pretrain_lr {
+        cfg.encoder_pretrain_lr = Some(x);
     }
     if let Some(x) = a.first_window_action_weight {
         cfg.first_window_action_weight = x;
