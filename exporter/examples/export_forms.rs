@@ -59,10 +59,13 @@ fn main() -> anyhow::Result<()> {
     };
     let r = export(&PathBuf::from(&args[0]), &PathBuf::from(&args[1]), &opts)?;
     for g in &r.graphs {
+        let outputs: Vec<String> = (g.parity.outputs.iter())
+            .map(|o| format!("{} {:.3e}", o.name, o.max_abs))
+            .collect();
         println!(
-            "{:?}: max abs error vs golden {:.3e} ({} KB)",
+            "{:?}: max abs error vs golden {} ({} KB)",
             g.role,
-            g.parity.outputs[0].max_abs,
+            outputs.join(", "),
             g.bytes / 1024
         );
     }
