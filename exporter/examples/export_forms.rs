@@ -59,7 +59,10 @@ fn main() -> anyhow::Result<()> {
     };
     let r = export(&PathBuf::from(&args[0]), &PathBuf::from(&args[1]), &opts)?;
     for g in &r.graphs {
-        let outputs: Vec<String> = (g.parity.outputs.iter())
+        let outputs: Vec<String> = g
+            .parity
+            .outputs
+            .iter()
             .map(|o| format!("{} {:.3e}", o.name, o.max_abs))
             .collect();
         println!(

@@ -284,12 +284,12 @@ impl TrainConfig {
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err(format!("lr = {}: must be positive and finite", self.lr));
         }
-        if let Some(lr) = self.encoder_pretrain_lr {
-            if !(lr > 0.0 && lr.is_finite()) {
-                return Err(format!(
-                    "encoder_pretrain_lr = {lr}: must be positive and finite"
-                ));
-            }
+        if let Some(lr) = self.encoder_pretrain_lr
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            return Err(format!(
+                "encoder_pretrain_lr = {lr}: must be positive and finite"
+            ));
         }
         let lw = &self.loss_weights;
         for (name, x) in [
