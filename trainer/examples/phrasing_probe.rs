@@ -12,6 +12,7 @@
 //! pre-trained on).
 
 use anyhow::{Context, bail};
+use dynamind_sim::dataset::Dataset;
 use dynamind_sim::tasks::{HELD_OUT_FROM, PHRASINGS, Task};
 use dynamind_trainer::data::{BLOCKS_XY, embed_instruction, load_dataset};
 use dynamind_trainer::losses::{host, tensor};
@@ -34,31 +35,13 @@ fn main() -> anyhow::Result<()> {
     let cfg: TrainConfig =
         serde_json::from_str(&text).with_context(|| config.display().to_string())?;
     let eps = load_dataset(&data, &cfg.spec)?;
-    let index = data.join("index.json");
-    let index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&index)?)?;
-    let listed = index["episodes"]
-        .as_array()
-        .context("index.json: episodes")?;
-    let tasks = listed
-        .iter()
-        .enumerate()
-        .map(|(i, e)| {
-            e["task"]
-                .as_str()
-                .with_context(|| format!("index.json: episode {i}: task"))
-        })
-        .collect::<anyhow::Result<Vec<&str>>>()?;
-    if tasks.len() != eps.len() {
-        bail!(
-            "index.json lists {} tasks for {} episodes",
-            tasks.len(),
-            eps.len()
-        );
-    }
+    // The data set's own index (the reader load_dataset opens), in the same episode order.
+    let index = Dataset::open(&data).map_err(|e| anyhow::anyhow!("{}: {e}", data.display()))?;
+    let tasks: Vec<&str> = index.episodes().iter().map(|e| e.task.as_str()).collect();
     let key = PretrainKey::new(&cfg, &data.to_string_lossy(), &eps);
-    let spec = cfg.spec.clone();
     let mut tr = Trainer::new(cfg, &eps);
     tr.load_pretrained(&run, &key)?;
+    let spec = &tr.cfg.spec;
     let aux = tr.net().aux.as_ref();
     let head = aux
         .and_then(|a| a.frame_target.clone())
