@@ -74,6 +74,15 @@ const IMAGE_SHIFT: f32 = 0.5 / 127.5;
 /// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
 const SOFTMAX_CLIP: f32 = 80.0;
 
+/// A u8 map a `ConvInteger` reads: `node` holds input channels `channels` (in order) of the
+/// conv's input, value v standing for (v − zero_point)·scale.
+struct U8Map {
+    node: String,
+    scale: f32,
+    zero_point: u8,
+    channels: Vec<usize>,
+}
+
 /// A LayerNorm's γ and β, moved into the linears that read it.
 struct Affine {
     gamma: Vec<f32>,
@@ -124,15 +133,25 @@ impl<'a> G<'a> {
         (self.b.weight_u8(&wname, &[din, dout], wq), scales)
     }
 
-    /// Quantise conv layer `i`'s weight (`[co, c_in, k, k]`, stored as
-    /// `encoder.convs.{i}.weight_quantized`) to u8 per output channel, record it for the
-    /// manifest and add it to the graph. Returns the node, the scales and the f32 bias; layer 0's
-    /// bias absorbs the half-step shift of the u8 image (value v stands for (v − 128)/127.5, the
-    /// contract's v/127.5 − 1 shifted by half a step; exact away from the zero padding).
-    fn conv_weight_u8(&mut self, i: usize, co: usize, c_in: usize) -> (String, Vec<f32>, Vec<f32>) {
+    /// Quantise conv layer `i`'s weight (`[co, c_in, k, k]`) to u8 per output channel, record it
+    /// for the manifest and add it to the graph, one tensor per group of input channels
+    /// (`groups`, see [`quant::activation_groups`]; the rows' scales span all of them):
+    /// `encoder.convs.{i}.weight_quantized`, or with several groups `….weight_quantized.{g}`
+    /// holding group `g`'s input channels. Returns the nodes, the scales and the f32 bias;
+    /// layer 0's bias absorbs the half-step shift of the u8 image (value v stands for
+    /// (v − 128)/127.5, the contract's v/127.5 − 1 shifted by half a step; exact away from the
+    /// zero padding).
+    fn conv_weight_u8(
+        &mut self,
+        i: usize,
+        co: usize,
+        groups: &[Vec<usize>],
+    ) -> (Vec<String>, Vec<f32>, Vec<f32>) {
         let wt = &self.w.get(&format!("encoder.convs.{i}.weight")).data;
         let bs = &self.w.get(&format!("encoder.convs.{i}.bias")).data;
-        let per = c_in * CONV_KERNEL * CONV_KERNEL;
+        let kk = CONV_KERNEL * CONV_KERNEL;
+        let c_in: usize = groups.iter().map(Vec::len).sum();
+        let per = c_in * kk;
         let (wq, scales) = quant::per_row_u8(wt, co, per);
         let bias: Vec<f32> = (0..co)
             .map(|o| match i {
@@ -140,21 +159,85 @@ impl<'a> G<'a> {
                 _ => bs[o],
             })
             .collect();
-        let wname = format!("encoder.convs.{i}.weight_quantized");
+        let mut nodes = Vec::with_capacity(groups.len());
+        for (n, channels) in groups.iter().enumerate() {
+            let wname = match groups.len() {
+                1 => format!("encoder.convs.{i}.weight_quantized"),
+                _ => format!("encoder.convs.{i}.weight_quantized.{n}"),
+            };
+            self.q.push(QuantParam {
+                tensor: wname.clone(),
+                scale: scales.clone(),
+                zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
+                axis: Some(0),
+            });
+            let mut part = Vec::with_capacity(co * channels.len() * kk);
+            for o in 0..co {
+                for &c in channels {
+                    part.extend_from_slice(&wq[o * per + c * kk..][..kk]);
+                }
+            }
+            let dims = [co, channels.len(), CONV_KERNEL, CONV_KERNEL];
+            nodes.push(self.b.weight_u8(&wname, &dims, part));
+        }
+        (nodes, scales, bias)
+    }
+    /// Quantise the ReLU output `x` (`[1, c, h, w]`, channel maxima `maxima`) to u8 with zero
+    /// point 0, one map per channel group (`groups`, from [`quant::activation_groups`]) with
+    /// the scale of its largest maximum; a single group is the whole map (no Gather). The
+    /// manifest gets `tensor` with one scale, or per channel (axis 1) its group's.
+    fn quantize_relu_groups(
+        &mut self,
+        x: &str,
+        tensor: String,
+        maxima: &[f32],
+        groups: Vec<Vec<usize>>,
+    ) -> Vec<U8Map> {
+        let scale_of =
+            |channels: &[usize]| channels.iter().map(|&c| maxima[c]).fold(1e-6, f32::max) / 255.0;
+        if let [channels] = groups.as_slice() {
+            let scale = scale_of(channels);
+            let node = self.quantize_relu_u8(x, tensor, scale);
+            return vec![U8Map {
+                node,
+                scale,
+                zero_point: 0,
+                channels: channels.clone(),
+            }];
+        }
+        let mut per_channel = vec![0f32; maxima.len()];
+        for channels in &groups {
+            let scale = scale_of(channels);
+            channels.iter().for_each(|&c| per_channel[c] = scale);
+        }
         self.q.push(QuantParam {
-            tensor: wname.clone(),
-            scale: scales.clone(),
-            zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
-            axis: Some(0),
+            tensor,
+            zero_point: vec![0; per_channel.len()],
+            scale: per_channel,
+            axis: Some(1),
         });
-        let node = self
-            .b
-            .weight_u8(&wname, &[co, c_in, CONV_KERNEL, CONV_KERNEL], wq);
-        (node, scales, bias)
+        groups
+            .into_iter()
+            .map(|channels| {
+                let scale = scale_of(&channels);
+                let idx: Vec<i64> = channels.iter().map(|&c| c as i64).collect();
+                let idx = self.b.const_i64("channels", &idx);
+                let part = self
+                    .b
+                    .op("Gather", &[x, &idx], vec![("axis", Attr::Int(1))]);
+                let s = self.b.const_f32("a_scale", &[], &[scale]);
+                let z = self.b.const_u8("a_zp", &[], &[0]);
+                let node = self.b.op("QuantizeLinear", &[&part, &s, &z], vec![]);
+                U8Map {
+                    node,
+                    scale,
+                    zero_point: 0,
+                    channels,
+                }
+            })
+            .collect()
     }
 
-    /// `x` (f32, ≥ 0: after a ReLU) to u8 with zero point 0 and `scale`, recorded as `tensor`
-    /// for the manifest: the input of the next integer conv.
     fn quantize_relu_u8(&mut self, x: &str, tensor: String, scale: f32) -> String {
         self.q.push(QuantParam {
             tensor,
@@ -511,7 +594,8 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let mut x_scale = IMAGE_SCALE;
             let mut x_zp = IMAGE_ZERO_POINT;
             for (i, (co, st)) in layers() {
-                let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
+                let (wns, w_scales, bias) = g.conv_weight_u8(i, co, &[(0..c_in).collect()]);
+                let wn = &wns[0];
                 // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
                 // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
                 // symmetric around 128 instead.
@@ -556,7 +640,7 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 let yz = g.b.const_u8("y_zp", &[], &[y_zp]);
                 x = g.b.op(
                     "QLinearConv",
-                    &[&x, &xs, &xz, &wn, &ws, &wz, &ys, &yz, &bn],
+                    &[&x, &xs, &xz, wn, &ws, &wz, &ys, &yz, &bn],
                     conv_attrs(st),
                 );
                 x_scale = op_y_scale;
@@ -608,27 +692,41 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             // Each ConvInteger's exact i32 sums are dequantised in f32 (per output channel:
             // input scale × weight scale, plus the bias), so FiLM and the ReLU see the conv's
             // output without a u8 step in between; after the ReLU the map goes back to u8 (zero
-            // point 0, one calibrated scale per layer) for the next conv.
-            let mut x = image.clone();
-            let mut x_scale = IMAGE_SCALE;
-            let mut x_zp = IMAGE_ZERO_POINT;
+            // point 0, calibrated scales) for the next conv: one scale per layer, or where one
+            // outlier channel would starve the rest, one per channel group
+            // (`quant::activation_groups`), each group read by a ConvInteger of its own whose
+            // dequantised sums are added.
+            let mut x = vec![U8Map {
+                node: image.clone(),
+                scale: IMAGE_SCALE,
+                zero_point: IMAGE_ZERO_POINT,
+                channels: (0..c_in).collect(),
+            }];
             let mut xf = String::new();
             for (i, (co, st)) in layers() {
-                let (wn, w_scales, bias) = g.conv_weight_u8(i, co, c_in);
+                let groups: Vec<Vec<usize>> = x.iter().map(|m| m.channels.clone()).collect();
+                let (wns, w_scales, bias) = g.conv_weight_u8(i, co, &groups);
                 let bn =
                     g.b.weight_f32(&format!("encoder.convs.{i}.bias"), &[1, co, 1, 1], &bias);
-                let xz = g.b.const_u8("x_zp", &[], &[x_zp]);
-                let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
-                let acc = g.b.op("ConvInteger", &[&x, &wn, &xz, &wz], conv_attrs(st));
-                let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
-                let s: Vec<f32> = w_scales.iter().map(|w| w * x_scale).collect();
-                let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
-                let y = g.b.op("Mul", &[&accf, &sn], vec![]);
-                let mut y = g.b.op("Add", &[&y, &bn], vec![]);
+                let mut sum = String::new();
+                for (n, (m, wn)) in x.iter().zip(&wns).enumerate() {
+                    let xz = g.b.const_u8("x_zp", &[], &[m.zero_point]);
+                    let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+                    let acc =
+                        g.b.op("ConvInteger", &[&m.node, wn, &xz, &wz], conv_attrs(st));
+                    let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
+                    let s: Vec<f32> = w_scales.iter().map(|w| w * m.scale).collect();
+                    let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
+                    let part = g.b.op("Mul", &[&accf, &sn], vec![]);
+                    sum = match n {
+                        0 => part,
+                        _ => g.b.op("Add", &[&sum, &part], vec![]),
+                    };
+                }
+                let mut y = g.b.op("Add", &[&sum, &bn], vec![]);
                 if let Some(q) = &instruction {
                     y = g.film(&y, q, i, co);
                 }
-                c_in = co;
                 if keypoints && i == last {
                     xf = y;
                     break;
@@ -640,16 +738,19 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 } else {
                     (&cal.conv_max, format!("encoder.convs.{i}.output"))
                 };
-                let a_scale = Calibration::layer(ranges, i) / 255.0;
-                x = g.quantize_relu_u8(&xf, tensor, a_scale);
-                x_scale = a_scale;
-                x_zp = 0;
+                let maxima = Calibration::channels(ranges, i, co);
+                // The last map of a flatten head feeds the fc's MatMulInteger: one scale there.
+                let groups = match i == last {
+                    true => vec![(0..co).collect()],
+                    false => quant::activation_groups(&maxima),
+                };
+                x = g.quantize_relu_groups(&xf, tensor, &maxima, groups);
             }
             if keypoints {
                 x_flat = g.keypoints(&xf);
             } else if forms.encoder_fc == LinearForm::DynamicInt8 {
-                x_flat = g.b.reshape(&x, &[1, flat]);
-                fc_input_scale = Some(x_scale);
+                x_flat = g.b.reshape(&x[0].node, &[1, flat]);
+                fc_input_scale = Some(x[0].scale);
             } else {
                 x_flat = g.b.reshape(&xf, &[1, flat]);
             }

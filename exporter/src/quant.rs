@@ -153,6 +153,46 @@ pub fn per_row_u8(w: &[f32], rows: usize, per_row: usize) -> (Vec<u8>, Vec<f32>)
     (out, scales)
 }
 
+/// How much a split must cut a u8 map's rounding noise before [`activation_groups`] makes it.
+pub const ACTIVATION_SPLIT_GAIN: f32 = 2.0;
+
+/// The channel groups of a u8 activation map that feeds a `ConvInteger`, from each channel's
+/// calibrated maximum: each group gets one scale (its largest maximum / 255) and a conv of its
+/// own over those input channels, whose dequantised sums are added. One group (every channel, in
+/// order) unless the channels split at some maximum into a low and a high group whose summed
+/// rounding noise (Σ over channels of its group's scale²) is at most 1/[`ACTIVATION_SPLIT_GAIN`]
+/// of one shared scale's; then the two groups, each in channel order, low first. Made for the
+/// one-channel outlier: a trained encoder whose layer has one channel at 8.6 and the other 31 at
+/// most 3.0 loses two thirds of their steps under one shared scale.
+pub fn activation_groups(maxima: &[f32]) -> Vec<Vec<usize>> {
+    let n = maxima.len();
+    let all: Vec<usize> = (0..n).collect();
+    let mut order = all.clone();
+    order.sort_by(|&a, &b| maxima[a].total_cmp(&maxima[b]).then(a.cmp(&b)));
+    let Some(&top) = order.last() else {
+        return vec![all];
+    };
+    let top = maxima[top];
+    let shared = n as f32 * top * top;
+    // Channels order[..k] form the low group, scale maxima[order[k - 1]].
+    let best = (1..n)
+        .map(|k| {
+            let low = maxima[order[k - 1]];
+            (k, k as f32 * low * low + (n - k) as f32 * top * top)
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    match best {
+        Some((k, noise)) if noise * ACTIVATION_SPLIT_GAIN <= shared => {
+            let mut low = order[..k].to_vec();
+            let mut high = order[k..].to_vec();
+            low.sort_unstable();
+            high.sort_unstable();
+            vec![low, high]
+        }
+        _ => vec![all],
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,5 +219,44 @@ mod tests {
         let (q, s) = per_row_u8(&[0.0; 8], 2, 4);
         assert_eq!(s, vec![1.0, 1.0]);
         assert!(q.iter().all(|&v| v == 128));
+    }
+
+    #[test]
+    fn one_outlier_channel_gets_a_group_of_its_own() {
+        // 31 channels at 2.0 and one at 8.6: 31·2² + 8.6² = 198 against 32·8.6² = 2367.
+        let mut m = vec![2.0f32; 32];
+        m[17] = 8.6;
+        let g = activation_groups(&m);
+        assert_eq!(g.len(), 2);
+        assert_eq!(g[1], vec![17]);
+        assert_eq!(g[0], (0..32).filter(|&c| c != 17).collect::<Vec<_>>());
+    }
+
+    #[test]
+    #[allow(clippy::approx_constant)] // 3.14 is a measured maximum, not π
+    fn even_ranges_keep_one_group() {
+        // runs/demo's second conv layer after FiLM, as calibrated on data/big3200: its best
+        // split (20 channels up to 2.32 and 12 up to 3.7) cuts the noise 1.73×.
+        let m = [
+            0.78f32, 0.9, 0.93, 1.09, 1.11, 1.12, 1.34, 1.34, 1.41, 1.49, 1.49, 1.54, 1.55, 1.75,
+            1.85, 1.9, 2.06, 2.06, 2.1, 2.11, 2.32, 2.55, 2.63, 2.71, 2.72, 2.8, 2.97, 3.04, 3.14,
+            3.21, 3.41, 3.7,
+        ];
+        assert_eq!(activation_groups(&m), vec![(0..32).collect::<Vec<_>>()]);
+        assert_eq!(activation_groups(&[1.0]), vec![vec![0]]);
+        assert_eq!(activation_groups(&[]), vec![Vec::<usize>::new()]);
+    }
+
+    #[test]
+    fn the_split_is_made_where_it_cuts_the_noise_most() {
+        // Maxima 1, 4, 1, 10, 4, 1: low = the three 1s costs 3·1 + 3·100 = 303, low = the
+        // five up to 4 costs 5·16 + 100 = 180, one shared scale 6·100 = 600: the five and {3}.
+        let m = [1.0f32, 4.0, 1.0, 10.0, 4.0, 1.0];
+        assert_eq!(activation_groups(&m), vec![vec![0, 1, 2, 4, 5], vec![3]]);
+        // 2, 2, 2, 3: the best split (3·4 + 9 = 21 against 36) cuts the noise 1.7×, not 2×.
+        assert_eq!(
+            activation_groups(&[2.0, 2.0, 2.0, 3.0]),
+            vec![vec![0, 1, 2, 3]]
+        );
     }
 }

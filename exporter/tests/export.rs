@@ -290,6 +290,107 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
     }
 }
 
+/// Scale conv layer 0's output channel `k` of a FiLM run by `s` (its weights, bias and FiLM β)
+/// and layer 1's weights on that input channel by `1/s`: the model computes the same (ReLU and
+/// FiLM's `x·(1+γ)` are homogeneous), but channel `k`'s activations are `s` times the others'.
+fn make_outlier_channel(run: &Path, spec: &ModelSpec, k: usize, s: f32) {
+    let c0 = usize::from(spec.conv_channels[0]);
+    let kk = 4 * 4;
+    edit_weights(run, |t| {
+        for (name, _, shape, data) in t.iter_mut() {
+            let mut v: Vec<f32> = data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            match name.as_str() {
+                "encoder.convs.0.weight" => {
+                    let per = v.len() / c0;
+                    v[k * per..(k + 1) * per].iter_mut().for_each(|w| *w *= s);
+                }
+                "encoder.convs.0.bias" | "encoder.films.0.bias" => {
+                    let at = if name.contains("films") { c0 + k } else { k };
+                    v[at] *= s;
+                }
+                "encoder.films.0.weight" => {
+                    let cols = shape[1];
+                    v.iter_mut()
+                        .skip(c0 + k)
+                        .step_by(cols)
+                        .for_each(|w| *w *= s);
+                }
+                "encoder.convs.1.weight" => {
+                    let (co, ci) = (shape[0], shape[1]);
+                    for o in 0..co {
+                        let at = (o * ci + k) * kk;
+                        v[at..at + kk].iter_mut().for_each(|w| *w /= s);
+                    }
+                }
+                _ => continue,
+            }
+            *data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        }
+    });
+}
+
+#[test]
+fn an_outlier_channel_gets_its_own_u8_scale_and_conv_and_the_error_stays_where_it_was() {
+    // One channel of the first FiLM output 8× the others': under one shared u8 scale the other
+    // channels would keep an eighth of their steps. The exporter splits the map into two
+    // channel groups (`quant::activation_groups`), each with its scale and a ConvInteger of its
+    // own, so the int8 error stays near the unscaled model's (measured: embedding error 0.0061
+    // without the outlier; with it 0.0102 split, 0.0150 under one shared scale).
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        encoder_film: true,
+        encoder_head: EncoderHead::SpatialSoftmax,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 12);
+    let frame_error = |run: &Path, out: &str| {
+        let r = export(run, &tmp.path().join(out), &opts(Precision::Int8)).unwrap();
+        let m = Manifest::read(&tmp.path().join(out)).unwrap();
+        let frame = r
+            .graphs
+            .iter()
+            .find(|g| g.role == GraphRole::Frame)
+            .unwrap();
+        let err = frame.parity.outputs[0].max_abs;
+        (err, m)
+    };
+    let (plain_err, plain) = frame_error(&run, "plain");
+    let film0 = quant(&plain.graphs[0], "encoder.films.0.output").unwrap();
+    assert_eq!(film0.scale.len(), 1, "even channels: one scale");
+    make_outlier_channel(&run, &spec, 3, 8.0);
+    let b32 = tmp.path().join("b32");
+    export(&run, &b32, &opts(Precision::Fp32)).unwrap();
+    check_bundle_against_golden(&run, &b32, 1e-4);
+    let (split_err, m) = frame_error(&run, "split");
+    check_bundle_against_golden(&run, &tmp.path().join("split"), 0.25);
+    let film0 = quant(&m.graphs[0], "encoder.films.0.output").unwrap();
+    assert_eq!(film0.axis, Some(1));
+    assert_eq!(film0.scale.len(), usize::from(spec.conv_channels[0]));
+    let top = film0.scale[3];
+    assert!(
+        film0
+            .scale
+            .iter()
+            .enumerate()
+            .all(|(c, &v)| c == 3 || v < top / 2.0),
+        "channel 3 alone in the high group: {:?}",
+        film0.scale
+    );
+    for g in 0..2 {
+        let name = format!("encoder.convs.1.weight_quantized.{g}");
+        assert!(quant(&m.graphs[0], &name).is_some(), "{name}");
+    }
+    let frame = std::fs::read(tmp.path().join("split/frame.onnx")).unwrap();
+    assert!(String::from_utf8_lossy(&frame).contains("Gather"));
+    assert!(
+        split_err < 2.0 * plain_err,
+        "embedding error {split_err} with the outlier vs {plain_err} without"
+    );
+}
+
 #[test]
 fn the_qlinearconv_form_kept_for_measurement_still_scales_each_channel_before_film() {
     // `ConvForm::QLinear` (the int8 convs before session 17) stays selectable for the export_forms
