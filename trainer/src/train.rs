@@ -241,7 +241,8 @@ impl TrainConfig {
 
     /// The default recipe, what `dynamind-train fit` trains without `--config`: the demo spec
     /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
-    /// found it needs: 1800 steps of encoder pre-training on the frame read-outs (block
+    /// found it needs: 1800 steps of encoder pre-training at a constant learning rate of 0.004
+    /// (the policy's peak rate stays 0.001; `runs/compare-plr4`) on the frame read-outs (block
     /// positions, measured joints, and at weight 8 each the named block and the destination
     /// region its first subtask brings it to), then the encoder frozen (its embeddings read from
     /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
@@ -259,6 +260,7 @@ impl TrainConfig {
         c.encoder_frozen = true;
         c.encoder_grad_scale = 0.0;
         c.encoder_pretrain_steps = 1800;
+        c.encoder_pretrain_lr = Some(4e-3);
         c.first_window_action_weight = 10.0;
         c
     }
