@@ -15,8 +15,9 @@ use anyhow::{Context, bail};
 use dynamind_sim::dataset::Dataset;
 use dynamind_sim::tasks::{HELD_OUT_FROM, PHRASINGS, Task};
 use dynamind_trainer::data::{BLOCKS_XY, embed_instruction, load_dataset};
+use dynamind_trainer::files::{CONFIG_FILE, read_config};
 use dynamind_trainer::losses::{host, tensor};
-use dynamind_trainer::train::{PretrainKey, TrainConfig, Trainer};
+use dynamind_trainer::train::{PretrainKey, Trainer};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -30,10 +31,7 @@ fn main() -> anyhow::Result<()> {
         Some(n) => n.parse().context("EPISODES")?,
         None => usize::MAX,
     };
-    let config = run.join("config.json");
-    let text = std::fs::read_to_string(&config).with_context(|| config.display().to_string())?;
-    let cfg: TrainConfig =
-        serde_json::from_str(&text).with_context(|| config.display().to_string())?;
+    let cfg = read_config(&run.join(CONFIG_FILE))?;
     let eps = load_dataset(&data, &cfg.spec)?;
     // The data set's own index (the reader load_dataset opens), in the same episode order.
     let index = Dataset::open(&data).map_err(|e| anyhow::anyhow!("{}: {e}", data.display()))?;

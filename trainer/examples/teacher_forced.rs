@@ -13,9 +13,9 @@
 //! `cargo run --release -p dynamind-trainer --example teacher_forced -- RUN DATA [FIRST] [BATCHES]`
 
 use dynamind_trainer::data::{embed_instruction, load_dataset, sample_batch};
-use dynamind_trainer::files::CONFIG_FILE;
+use dynamind_trainer::files::{CONFIG_FILE, read_config};
 use dynamind_trainer::rng::Rng;
-use dynamind_trainer::train::{CHECKPOINT_DIR, TrainConfig, Trainer, batch_losses};
+use dynamind_trainer::train::{CHECKPOINT_DIR, Trainer, batch_losses};
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -23,8 +23,7 @@ fn main() -> anyhow::Result<()> {
     anyhow::ensure!(args.len() >= 2, "usage: RUN DATA [FIRST] [BATCHES]");
     let run = PathBuf::from(&args[0]);
     let file = run.join(CONFIG_FILE);
-    let cfg: TrainConfig = serde_json::from_str(&std::fs::read_to_string(&file)?)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+    let cfg = read_config(&file)?;
     let seg: usize = args.get(2).map_or(Ok(cfg.segment_frames), |s| s.parse())?;
     let batches: usize = args.get(3).map_or(Ok(40), |s| s.parse())?;
     let mut check = cfg.clone();

@@ -3,6 +3,7 @@
 
 use crate::infer::TickRecord;
 use crate::model::DynaMind;
+use crate::train::TrainConfig;
 use burn::module::Module;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
@@ -83,6 +84,22 @@ pub fn read_spec(path: &Path) -> Result<ModelSpec, FileError> {
     })?;
     spec.validate().map_err(|e| err(path, e))?;
     Ok(spec)
+}
+
+/// Read a training configuration (a run's `config.json`, or a `fit --config` file); a file that
+/// does not parse is named with the line and column.
+pub fn read_config(path: &Path) -> Result<TrainConfig, FileError> {
+    let text = std::fs::read_to_string(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| {
+        err(
+            path,
+            format!(
+                "line {}, column {}: not a training configuration: {e}",
+                e.line(),
+                e.column()
+            ),
+        )
+    })
 }
 
 /// Write `value` as pretty JSON with a trailing newline.
@@ -201,4 +218,25 @@ pub fn write_golden(
         serde_json::to_string(spec).map_err(|e| err(path, e))?,
     );
     safetensors::serialize_to_file(views, Some(meta), path).map_err(|e| err(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn read_config_round_trips_and_names_where_a_file_breaks() {
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join(CONFIG_FILE);
+        let cfg = TrainConfig::recipe(700, 3);
+        write_json(&good, &cfg).unwrap();
+        assert_eq!(read_config(&good).unwrap(), cfg);
+        let bad = dir.path().join("bad.json");
+        std::fs::write(&bad, "{\n  \"steps\": \"many\"\n}\n").unwrap();
+        let e = read_config(&bad).unwrap_err().to_string();
+        assert!(e.starts_with(&bad.display().to_string()), "{e}");
+        assert!(e.contains("line 2, column"), "{e}");
+        let missing = read_config(&dir.path().join("none.json")).unwrap_err();
+        assert!(missing.to_string().contains("cannot read"), "{missing}");
+    }
 }

@@ -6,8 +6,8 @@ use clap::{Args, ValueEnum};
 use dynamind_firmware_config::model::{EncoderHead, Proprio, Variant, Weighting};
 use dynamind_trainer::data::{Episode, embed_instruction, load_dataset};
 use dynamind_trainer::files::{
-    CONFIG_FILE, GOLDEN_FILE, GoldenEpisode, MODEL_FILE, SPEC_FILE, load_model, save_model,
-    write_golden, write_json,
+    CONFIG_FILE, GOLDEN_FILE, GoldenEpisode, MODEL_FILE, SPEC_FILE, load_model, read_config,
+    save_model, write_golden, write_json,
 };
 use dynamind_trainer::infer::Stepper;
 use dynamind_trainer::losses::SeqReduce;
@@ -205,13 +205,6 @@ pub struct FitArgs {
 }
 
 /// A training configuration file (`--config`, or a run's `config.json`).
-fn read_config(path: &Path) -> anyhow::Result<TrainConfig> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a training configuration", path.display()))
-}
-
 fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     let mut cfg = match &a.config {
         Some(p) => {
