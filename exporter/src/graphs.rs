@@ -182,6 +182,7 @@ impl<'a> G<'a> {
         }
         (nodes, scales, bias)
     }
+
     /// Quantise the ReLU output `x` (`[1, c, h, w]`, channel maxima `maxima`) to u8 with zero
     /// point 0, one map per channel group (`groups`, from [`quant::activation_groups`]) with
     /// the scale of its largest maximum; a single group is the whole map (no Gather). The
@@ -238,6 +239,8 @@ impl<'a> G<'a> {
             .collect()
     }
 
+    /// `x` (f32, ≥ 0: after a ReLU) to u8 with zero point 0 and `scale`, recorded as `tensor`
+    /// for the manifest: the input of the next integer conv.
     fn quantize_relu_u8(&mut self, x: &str, tensor: String, scale: f32) -> String {
         self.q.push(QuantParam {
             tensor,
@@ -740,9 +743,10 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
                 };
                 let maxima = Calibration::channels(ranges, i, co);
                 // The last map of a flatten head feeds the fc's MatMulInteger: one scale there.
-                let groups = match i == last {
-                    true => vec![(0..co).collect()],
-                    false => quant::activation_groups(&maxima),
+                let groups = if i == last {
+                    vec![(0..co).collect()]
+                } else {
+                    quant::activation_groups(&maxima)
                 };
                 x = g.quantize_relu_groups(&xf, tensor, &maxima, groups);
             }

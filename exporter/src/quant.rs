@@ -235,8 +235,9 @@ mod tests {
     #[test]
     #[allow(clippy::approx_constant)] // 3.14 is a measured maximum, not π
     fn even_ranges_keep_one_group() {
-        // runs/demo's second conv layer after FiLM, as calibrated on data/big3200: its best
-        // split (20 channels up to 2.32 and 12 up to 3.7) cuts the noise 1.73×.
+        // The second conv layer after FiLM of sessions 17–22's runs/demo, as calibrated on
+        // data/big3200: its best split (20 channels up to 2.32 and 12 up to 3.7) cuts the
+        // noise 1.73×.
         let m = [
             0.78f32, 0.9, 0.93, 1.09, 1.11, 1.12, 1.34, 1.34, 1.41, 1.49, 1.49, 1.54, 1.55, 1.75,
             1.85, 1.9, 2.06, 2.06, 2.1, 2.11, 2.32, 2.55, 2.63, 2.71, 2.72, 2.8, 2.97, 3.04, 3.14,
