@@ -295,7 +295,6 @@ fn film_encoder_exports_both_precisions_and_its_frame_graph_reads_the_instructio
 /// FiLM's `x·(1+γ)` are homogeneous), but channel `k`'s activations are `s` times the others'.
 fn make_outlier_channel(run: &Path, spec: &ModelSpec, k: usize, s: f32) {
     let c0 = usize::from(spec.conv_channels[0]);
-    let kk = 4 * 4;
     edit_weights(run, |t| {
         for (name, _, shape, data) in t.iter_mut() {
             let mut v: Vec<f32> = data
@@ -319,7 +318,7 @@ fn make_outlier_channel(run: &Path, spec: &ModelSpec, k: usize, s: f32) {
                         .for_each(|w| *w *= s);
                 }
                 "encoder.convs.1.weight" => {
-                    let (co, ci) = (shape[0], shape[1]);
+                    let (co, ci, kk) = (shape[0], shape[1], shape[2] * shape[3]);
                     for o in 0..co {
                         let at = (o * ci + k) * kk;
                         v[at..at + kk].iter_mut().for_each(|w| *w /= s);
