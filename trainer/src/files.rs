@@ -73,33 +73,28 @@ pub fn load_model(spec: &ModelSpec, path: &Path, device: &Device) -> Result<Dyna
     Ok(model)
 }
 
-/// Read and validate a `spec.json`.
-pub fn read_spec(path: &Path) -> Result<ModelSpec, FileError> {
-    let text = std::fs::read_to_string(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
-    let spec: ModelSpec = serde_json::from_str(&text).map_err(|e| {
-        err(
-            path,
-            format!("line {}, column {}: {e}", e.line(), e.column()),
-        )
-    })?;
-    spec.validate().map_err(|e| err(path, e))?;
-    Ok(spec)
-}
-
-/// Read a training configuration (a run's `config.json`, or a `fit --config` file); a file that
-/// does not parse is named with the line and column.
-pub fn read_config(path: &Path) -> Result<TrainConfig, FileError> {
+/// Read a JSON file into `T`; a file that cannot be read or does not parse is named, with the
+/// line and column where it breaks.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, FileError> {
     let text = std::fs::read_to_string(path).map_err(|e| err(path, format!("cannot read: {e}")))?;
     serde_json::from_str(&text).map_err(|e| {
         err(
             path,
-            format!(
-                "line {}, column {}: not a training configuration: {e}",
-                e.line(),
-                e.column()
-            ),
+            format!("line {}, column {}: {e}", e.line(), e.column()),
         )
     })
+}
+
+/// Read and validate a `spec.json`.
+pub fn read_spec(path: &Path) -> Result<ModelSpec, FileError> {
+    let spec: ModelSpec = read_json(path)?;
+    spec.validate().map_err(|e| err(path, e))?;
+    Ok(spec)
+}
+
+/// Read a training configuration (a run's `config.json`, or a `fit --config` file).
+pub fn read_config(path: &Path) -> Result<TrainConfig, FileError> {
+    read_json(path)
 }
 
 /// Write `value` as pretty JSON with a trailing newline.

@@ -5,7 +5,7 @@ use crate::data::{
     BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, per_frame, sample_batch,
     sample_frames,
 };
-use crate::files::{FileError, write_json};
+use crate::files::{FileError, read_json, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, score_guard_loss, tensor,
@@ -1138,10 +1138,7 @@ impl Trainer {
             file: f.to_path_buf(),
             message: m,
         };
-        let text =
-            std::fs::read_to_string(&file).map_err(|x| e(&file, format!("cannot read: {x}")))?;
-        let state: CheckpointState =
-            serde_json::from_str(&text).map_err(|x| e(&file, format!("line {}: {x}", x.line())))?;
+        let state: CheckpointState = read_json(&file)?;
         let mut old = state.config.clone();
         old.steps = cfg.steps;
         if old != cfg {
