@@ -194,43 +194,40 @@ impl<'a> G<'a> {
         maxima: &[f32],
         groups: Vec<Vec<usize>>,
     ) -> Vec<U8Map> {
-        let scale_of =
-            |channels: &[usize]| channels.iter().map(|&c| maxima[c]).fold(1e-6, f32::max) / 255.0;
-        if let [channels] = groups.as_slice() {
-            let scale = scale_of(channels);
-            let node = self.quantize_relu_u8(x, tensor, scale);
-            return vec![U8Map {
-                node,
-                scale,
-                zero_point: 0,
-                channels: channels.clone(),
-            }];
-        }
-        let mut per_channel = vec![0f32; maxima.len()];
-        for channels in &groups {
-            let scale = scale_of(channels);
-            channels.iter().for_each(|&c| per_channel[c] = scale);
-        }
+        let scales: Vec<f32> = groups
+            .iter()
+            .map(|g| g.iter().map(|&c| maxima[c]).fold(1e-6, f32::max) / 255.0)
+            .collect();
+        let single = groups.len() == 1;
+        let (scale, axis) = if single {
+            (scales.clone(), None)
+        } else {
+            let mut per_channel = vec![0f32; maxima.len()];
+            for (channels, &s) in groups.iter().zip(&scales) {
+                channels.iter().for_each(|&c| per_channel[c] = s);
+            }
+            (per_channel, Some(1))
+        };
         self.q.push(QuantParam {
             tensor,
-            zero_point: vec![0; per_channel.len()],
-            scale: per_channel,
-            axis: Some(1),
+            zero_point: vec![0; scale.len()],
+            scale,
+            axis,
         });
         groups
             .into_iter()
-            .map(|channels| {
-                let scale = scale_of(&channels);
-                let idx: Vec<i64> = channels.iter().map(|&c| c as i64).collect();
-                let idx = self.b.const_i64("channels", &idx);
-                let part = self
-                    .b
-                    .op("Gather", &[x, &idx], vec![("axis", Attr::Int(1))]);
-                let s = self.b.const_f32("a_scale", &[], &[scale]);
-                let z = self.b.const_u8("a_zp", &[], &[0]);
-                let node = self.b.op("QuantizeLinear", &[&part, &s, &z], vec![]);
+            .zip(scales)
+            .map(|(channels, scale)| {
+                let part = if single {
+                    x.to_string()
+                } else {
+                    let idx: Vec<i64> = channels.iter().map(|&c| c as i64).collect();
+                    let idx = self.b.const_i64("channels", &idx);
+                    self.b
+                        .op("Gather", &[x, &idx], vec![("axis", Attr::Int(1))])
+                };
                 U8Map {
-                    node,
+                    node: self.quantize_u8(&part, scale),
                     scale,
                     zero_point: 0,
                     channels,
@@ -248,6 +245,11 @@ impl<'a> G<'a> {
             zero_point: vec![0],
             axis: None,
         });
+        self.quantize_u8(x, scale)
+    }
+
+    /// `QuantizeLinear` of `x` to u8 with zero point 0 and `scale`.
+    fn quantize_u8(&mut self, x: &str, scale: f32) -> String {
         let s = self.b.const_f32("a_scale", &[], &[scale]);
         let z = self.b.const_u8("a_zp", &[], &[0]);
         self.b.op("QuantizeLinear", &[x, &s, &z], vec![])
