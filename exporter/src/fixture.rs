@@ -117,13 +117,23 @@ pub fn write_weights(path: &Path, weights: &Weights) -> Result<(), ExportError> 
 /// Write a random-weight run directory for `spec` into `dir`: `model.safetensors`, `spec.json`,
 /// `config.json` and a `golden.safetensors` computed by the reference.
 pub fn random_run(dir: &Path, spec: &ModelSpec, seed: u64) -> Result<(), ExportError> {
+    run_with_weights(dir, spec, &random_weights(spec, seed), seed)
+}
+
+/// [`random_run`] with given weights (e.g. random ones edited into a case under test); `seed`
+/// draws the golden episodes' images.
+pub fn run_with_weights(
+    dir: &Path,
+    spec: &ModelSpec,
+    weights: &Weights,
+    seed: u64,
+) -> Result<(), ExportError> {
     spec.validate().map_err(|e| ExportError::Spec {
         file: dir.join(SPEC_FILE),
         message: e.to_string(),
     })?;
     std::fs::create_dir_all(dir).map_err(|e| ExportError::io(dir, e))?;
-    let weights = random_weights(spec, seed);
-    write_weights(&dir.join(MODEL_FILE), &weights)?;
+    write_weights(&dir.join(MODEL_FILE), weights)?;
     let spec_json =
         serde_json::to_string_pretty(spec).map_err(|e| ExportError::Options(e.to_string()))?;
     std::fs::write(dir.join(SPEC_FILE), spec_json + "\n")
@@ -131,7 +141,7 @@ pub fn random_run(dir: &Path, spec: &ModelSpec, seed: u64) -> Result<(), ExportE
     let config = format!("{{\"fixture\": true, \"seed\": {seed}}}\n");
     std::fs::write(dir.join("config.json"), config)
         .map_err(|e| ExportError::io(dir.join("config.json"), e))?;
-    let golden = golden_tensors(spec, &weights, seed)?;
+    let golden = golden_tensors(spec, weights, seed)?;
     let mut meta = HashMap::new();
     meta.insert("episodes".to_string(), FIXTURE_EPISODES.to_string());
     meta.insert(

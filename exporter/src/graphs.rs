@@ -71,9 +71,6 @@ const IMAGE_ZERO_POINT: u8 = 128;
 /// The half step the first conv's bias absorbs: contract value − quantised value.
 const IMAGE_SHIFT: f32 = 0.5 / 127.5;
 
-/// Largest score magnitude [`G::softmax_clipped`] passes to `exp`.
-const SOFTMAX_CLIP: f32 = 80.0;
-
 /// A u8 map a `ConvInteger` reads: `node` holds input channels `channels` (in order) of the
 /// conv's input, value v standing for (v − zero_point)·scale.
 struct U8Map {
@@ -438,23 +435,6 @@ impl<'a> G<'a> {
         (y, affine)
     }
 
-    /// `softmax(s)` over the last axis as `e / Σe` with `e = exp(clip(s, −80, 80))`: no row
-    /// maximum (tract 0.23.10's `ReduceMax` over rows of 17 is most of its `Softmax`,
-    /// docs/benchmarks.md item 4). Equal to the softmax wherever the row's largest score is in
-    /// [−80, 80] — masked −1e9 entries weigh e⁻⁸⁰ ≈ 2e-35 of an entry at 0 — and never NaN or
-    /// inf: e⁸⁰ · 17 entries stays far below f32's maximum.
-    fn softmax_clipped(&mut self, s: &str) -> String {
-        let lo = self.b.const_f32("softmax_lo", &[], &[-SOFTMAX_CLIP]);
-        let hi = self.b.const_f32("softmax_hi", &[], &[SOFTMAX_CLIP]);
-        let c = self.b.op("Clip", &[s, &lo, &hi], vec![]);
-        let e = self.b.op("Exp", &[&c], vec![]);
-        let axes = self.b.const_i64("softmax_axes", &[-1]);
-        let z = self
-            .b
-            .op("ReduceSum", &[&e, &axes], vec![("keepdims", Attr::Int(1))]);
-        self.b.op("Div", &[&e, &z], vec![])
-    }
-
     /// One pre-norm block over `x [n, D]` with one memory token `mem [1, D]`.
     fn block(&mut self, x: &str, n: usize, prefix: &str, mem: &str) -> String {
         let d = self.d();
@@ -498,7 +478,10 @@ impl<'a> G<'a> {
         }
         let m = self.b.const_f32("causal", &[n, n], &causal);
         let s = self.b.op("Add", &[&s, &m], vec![]);
-        let p = self.softmax_clipped(&s);
+        // tract's own Softmax (row max subtracted). The cheaper `exp(clip(s, ±80)) / Σ` without
+        // the row max (docs/benchmarks.md item 4) was wrong wherever a row held two scores above
+        // 80, as a policy trained at lr 0.002 does.
+        let p = self.b.op("Softmax", &[&s], vec![("axis", Attr::Int(-1))]);
         let c = self.b.op("MatMul", &[&p, &v], vec![]);
         let c = self.b.op(
             "Transpose",

@@ -1,7 +1,7 @@
 //! End-to-end exports of random-weight fixture runs, and every bad input the issue lists.
 
 use dynamind_exporter::fixture::{
-    random_run, random_weights, tiny_spec, write_safetensors, write_weights,
+    random_run, random_weights, run_with_weights, tiny_spec, write_safetensors, write_weights,
 };
 use dynamind_exporter::golden::{self, Value};
 use dynamind_exporter::quant::{ConvForm, Forms};
@@ -89,15 +89,15 @@ fn fp32_bundle_matches_reference_golden_within_1e4() {
     assert_eq!(m.spec, spec);
     assert_eq!(m.source, "tiny");
     assert!(m.graphs.iter().all(|g| g.quantisation.is_empty()));
-    // The transformer graphs use the forms tract runs fast (docs/benchmarks.md items 4, 5): no
-    // Softmax node (clipped exp / sum), and LayerNorm affines folded into the linears, except
-    // `actor.ln_in`, whose output also feeds the residual stream.
+    // The transformer graphs: tract's exact Softmax (not the score-capped exp / sum of
+    // docs/benchmarks.md item 4, see `sharp_attention_…`), and LayerNorm affines folded into the
+    // linears (item 5), except `actor.ln_in`, whose output also feeds the residual stream.
     for (file, betas) in [
         ("reason.onnx", vec![]),
         ("act.onnx", vec!["actor.ln_in.beta"]),
     ] {
         let text = String::from_utf8_lossy(&std::fs::read(out.join(file)).unwrap()).into_owned();
-        assert!(!text.contains("Softmax") && text.contains("Clip"), "{file}");
+        assert!(text.contains("Softmax") && !text.contains("Clip"), "{file}");
         let found: Vec<&str> = text
             .split(|c: char| !(c.is_ascii_alphanumeric() || c == '.' || c == '_'))
             .filter(|w| w.ends_with(".beta"))
@@ -119,6 +119,32 @@ fn fp32_bundle_matches_reference_golden_within_1e4() {
         .map(|e| e.unwrap().file_name())
         .collect();
     assert_eq!(siblings, vec![std::ffi::OsString::from("tiny")]);
+}
+
+/// Attention as sharp as a trained policy's: several scores of a row far above the 80 the
+/// clipped `exp / Σexp` form capped them at (that form, 2026-12-16 to 2026-12-23, gave a policy
+/// trained at lr 0.002 4.2e-2 reason error in fp32 against the reference's 3e-7). With q and k
+/// scaled 12× the scores are 144× the fixture's; the softmax must still be the reference's.
+#[test]
+fn sharp_attention_far_above_any_score_cap_matches_the_reference() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = tiny_spec();
+    let mut w = random_weights(&spec, 7);
+    for (name, t) in w.tensors.iter_mut() {
+        if name.contains(".self_attn.q.") || name.contains(".self_attn.k.") {
+            t.data.iter_mut().for_each(|v| *v *= 12.0);
+        }
+    }
+    let run = tmp.path().join("runs").join("sharp");
+    run_with_weights(&run, &spec, &w, 7).unwrap();
+    let out = tmp.path().join("b32");
+    let report = export(&run, &out, &opts(Precision::Fp32)).unwrap();
+    for g in &report.graphs {
+        for o in &g.parity.outputs {
+            assert!(o.max_abs <= 1e-4, "{:?} {}: {}", g.role, o.name, o.max_abs);
+        }
+    }
+    check_bundle_against_golden(&run, &out, 1e-4);
 }
 
 #[test]
