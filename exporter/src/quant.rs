@@ -93,10 +93,13 @@ impl Forms {
     /// `QLinearConv` chain rounded each conv's output to u8 first), every linear layer in int8
     /// compute except the FrameScorer and the layers on the action vector (tiny: 1.3% and
     /// 0.4% of the weights, more quantiser cost and error than saving), the actor's goal/frame
-    /// projections (alone they gave 6.7e-2 of the trained demo's action error) and FiLM's γ/β
-    /// (on the instruction, which needs no int8 compute). Those compute in f32, and all but the
-    /// action layers store their weights in u8 (weight-only): in f32 they made a FiLM keypoint
-    /// model's int8 bundle only 2.6× smaller than its fp32 one, the weights being a third of it.
+    /// projections (alone they gave 6.7e-2 of the trained demo's action error), FiLM's γ/β
+    /// (on the instruction, which needs no int8 compute) and the attention projections (their
+    /// per-tensor dynamic activation scale gave the lr-0.002 policy 0.334 act error against
+    /// 0.074 in f32 compute, and at 17 tokens the quantiser ops cost more time than the int8
+    /// kernels save). Those compute in f32, and all but the action layers store their weights
+    /// in u8 (weight-only): in f32 they made a FiLM keypoint model's int8 bundle only 2.6×
+    /// smaller than its fp32 one, the weights being a third of it.
     /// The keypoint head's fc stays f32 outright (`[2·c, D]`, 32 KB for the demo model): each
     /// frame embedding is a weighted sum of 64 image coordinates, and u8 weights on them (even
     /// weight-only) moved the frozen-encoder demo model's gripper logit across 0 near a grasp.
@@ -106,6 +109,7 @@ impl Forms {
         action_io: LinearForm::Float,
         actor_proj: LinearForm::WeightOnly,
         film: LinearForm::WeightOnly,
+        attention: LinearForm::WeightOnly,
         ..Forms::ALL_INT8
     };
 
