@@ -2,7 +2,7 @@
 # Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
 # (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps at lr 0.004 with
 # the frame read-outs, the destination one included, then the encoder frozen and 20 000 policy
-# steps)
+# steps at a peak lr of 0.002)
 # on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
 # run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with
 # runs/demo's (sha256sum). (Checked 2026-12-18 on the previous runs/demo, e49, through
@@ -21,8 +21,8 @@
 # it is recreated byte for byte in a few seconds. Training takes about 45 min on a 2-core
 # machine (release build; measured in parts: pre-training 880 s alone, the frozen encoder's
 # embedding table 117-168 s, 20 000 policy steps 2031-2655 s beside another training, at about
-# 3000 frames/s alone ≈ 1700 s). runs/demo (since session 23) is such a run (trainer run
-# pl4-s0, `runs/compare-plr4/dynamind-s0`) whose pre-training was loaded from runs/lab/plr4-s0,
+# 3000 frames/s alone ≈ 1700 s). runs/demo (since session 24) is such a run (trainer run
+# polr2-s0, `runs/compare-polr2/dynamind-s0`) whose pre-training was loaded from runs/lab/plr4-s0,
 # the same configuration and seed pre-trained in session 20 (`fit --pretrained-from`; its key
 # matched).
 set -euo pipefail

@@ -101,6 +101,10 @@
 //! | | reason | 5.7e-7 | 3.0e-2 | | | 789 | 223 |
 //! | | act | 9.3e-6 | 1.6e-1 (gripper 100%) | | | 792 | 225 |
 //! | | total | | | | | 1848 | 562, 3.29× |
+//! | `runs/demo` since session 24 (the recipe with the policy at lr 0.002; debug build beside two trainings, so no timings), 213 cases, int8 calibrated on `data/big3200`, attention projections weight-only and tract's exact `Softmax` (before: dynamic int8 attention, act 3.3e-1, refused; and the score-capped softmax, reason 4.2e-2 off in fp32 too) | frame | 5.4e-7 | 4.4e-2 (score 9.3e-2) | | | 267 | 113 |
+//! | | reason | 3.6e-7 | 2.9e-2 | | | 789 | 222 |
+//! | | act | 1.7e-5 | 7.4e-2 (gripper 100%) | | | 791 | 224 |
+//! | | total | | | | | 1848 | 560, 3.30× |
 //! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |

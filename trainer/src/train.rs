@@ -242,12 +242,13 @@ impl TrainConfig {
     /// The default recipe, what `dynamind-train fit` trains without `--config`: the demo spec
     /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
     /// found it needs: 1800 steps of encoder pre-training at a constant learning rate of 0.004
-    /// (the policy's peak rate stays 0.001; `runs/compare-plr4`) on the frame read-outs (block
+    /// (`runs/compare-plr4`) on the frame read-outs (block
     /// positions, measured joints, and at weight 8 each the named block and the destination
     /// region its first subtask brings it to), then the encoder frozen (its embeddings read from
     /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
-    /// weighted 10 in the action loss, the score guard on, and the hybrid goal reaching the
-    /// predicted dynamics after a fifth of the steps. `recipe(RECIPE_STEPS, 0)` is
+    /// weighted 10 in the action loss, the score guard on, the hybrid goal reaching the
+    /// predicted dynamics after a fifth of the steps, and the policy's peak learning rate 0.002
+    /// (`runs/compare-polr2`; 0.001 before 2026-12-22). `recipe(RECIPE_STEPS, 0)` is
     /// `runs/demo`'s configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
@@ -262,6 +263,7 @@ impl TrainConfig {
         c.encoder_pretrain_steps = 1800;
         c.encoder_pretrain_lr = Some(4e-3);
         c.first_window_action_weight = 10.0;
+        c.lr = 2e-3;
         c
     }
 
