@@ -122,7 +122,7 @@ fn fp32_bundle_matches_reference_golden_within_1e4() {
 }
 
 /// Attention as sharp as a trained policy's: several scores of a row far above the 80 the
-/// clipped `exp / Σexp` form capped them at (that form, 2026-12-16 to 2026-12-23, gave a policy
+/// clipped `exp / Σexp` form capped them at (that form, 2026-12-16 to 2026-12-22, gave a policy
 /// trained at lr 0.002 4.2e-2 reason error in fp32 against the reference's 3e-7). With q and k
 /// scaled 12× the scores are 144× the fixture's; the softmax must still be the reference's.
 #[test]

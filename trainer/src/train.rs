@@ -242,9 +242,9 @@ impl TrainConfig {
     /// The default recipe, what `dynamind-train fit` trains without `--config`: the demo spec
     /// (`ModelSpec::demo()`: FiLM encoder, keypoint head) and the training the lab log (README)
     /// found it needs: 1800 steps of encoder pre-training at a constant learning rate of 0.004
-    /// (`runs/compare-plr4`) on the frame read-outs (block
-    /// positions, measured joints, and at weight 8 each the named block and the destination
-    /// region its first subtask brings it to), then the encoder frozen (its embeddings read from
+    /// (`runs/compare-plr4`) on the frame read-outs (block positions, measured joints, and at
+    /// weight 8 each the named block and the destination region its first subtask brings it
+    /// to), then the encoder frozen (its embeddings read from
     /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
     /// weighted 10 in the action loss, the score guard on, the hybrid goal reaching the
     /// predicted dynamics after a fifth of the steps, and the policy's peak learning rate 0.002
