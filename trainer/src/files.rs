@@ -31,7 +31,8 @@ pub struct FileError {
     pub message: String,
 }
 
-fn err(file: &Path, message: impl ToString) -> FileError {
+/// A [`FileError`] naming `file`.
+pub(crate) fn err(file: &Path, message: impl ToString) -> FileError {
     FileError {
         file: file.to_path_buf(),
         message: message.to_string(),

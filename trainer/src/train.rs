@@ -5,7 +5,7 @@ use crate::data::{
     BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, per_frame, sample_batch,
     sample_frames,
 };
-use crate::files::{FileError, read_json, write_json};
+use crate::files::{FileError, err, read_json, write_json};
 use crate::losses::{
     SeqReduce, action_losses, consistency_loss, fuse, highest_variance_index, host, masked_mse,
     saliency_loss, scalar, score_guard_loss, tensor,
@@ -244,12 +244,11 @@ impl TrainConfig {
     /// found it needs: 1800 steps of encoder pre-training at a constant learning rate of 0.004
     /// (`runs/compare-plr4`) on the frame read-outs (block positions, measured joints, and at
     /// weight 8 each the named block and the destination region its first subtask brings it
-    /// to), then the encoder frozen (its embeddings read from
-    /// a table, so a policy step costs a seventh of an end-to-end one), the first window's ticks
-    /// weighted 10 in the action loss, the score guard on, the hybrid goal reaching the
-    /// predicted dynamics after a fifth of the steps, and the policy's peak learning rate 0.002
-    /// (`runs/compare-polr2`; 0.001 before 2026-12-22). `recipe(RECIPE_STEPS, 0)` is
-    /// `runs/demo`'s configuration.
+    /// to), then the encoder frozen (its embeddings read from a table, so a policy step costs a
+    /// seventh of an end-to-end one), the first window's ticks weighted 10 in the action loss,
+    /// the score guard on, the hybrid goal reaching the predicted dynamics after a fifth of the
+    /// steps, and the policy's peak learning rate 0.002 (`runs/compare-polr2`; 0.001 before
+    /// 2026-12-22). `recipe(RECIPE_STEPS, 0)` is `runs/demo`'s configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
         c.loss_weights.target_aux = 1.0;
@@ -930,10 +929,7 @@ impl Trainer {
             aux: net.aux.clone(),
         }
         .save_file(&file)
-        .map_err(|x| FileError {
-            file: file.with_extension("bpk"),
-            message: x.to_string(),
-        })?;
+        .map_err(|x| err(&file.with_extension("bpk"), x))?;
         write_json(&dir.join(PRETRAINED_KEY_FILE), key)
     }
 
@@ -943,18 +939,12 @@ impl Trainer {
     /// unless `dir`'s key equals `key`.
     pub fn load_pretrained(&mut self, dir: &Path, key: &PretrainKey) -> Result<(), FileError> {
         let key_file = dir.join(PRETRAINED_KEY_FILE);
-        let e = |file: &Path, message: String| FileError {
-            file: file.to_path_buf(),
-            message,
-        };
-        let text = std::fs::read_to_string(&key_file).map_err(|x| {
-            e(
-                &key_file,
-                format!("cannot read: {x} (was the run pre-trained?)"),
-            )
+        let theirs: serde_json::Value = read_json(&key_file).map_err(|mut x| {
+            if !key_file.is_file() {
+                x.message.push_str(" (was the run pre-trained?)");
+            }
+            x
         })?;
-        let theirs: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|x| e(&key_file, format!("line {}: {x}", x.line())))?;
         let ours = serde_json::to_value(key).expect("the key serialises");
         if let Some(field) = first_difference(&theirs, &ours) {
             // A field left out of a key (the destination read-out at weight 0) is "absent".
@@ -962,7 +952,7 @@ impl Trainer {
                 k.get(&field)
                     .map_or_else(|| "absent".to_string(), ToString::to_string)
             };
-            return Err(e(
+            return Err(err(
                 &key_file,
                 format!(
                     "`{field}` is {} there but {} here: that pre-training is not this run's",
@@ -986,7 +976,7 @@ impl Trainer {
             aux: net.aux,
         }
         .try_load_file(&file);
-        let loaded = loaded.map_err(|x| e(&file, x.to_string()))?;
+        let loaded = loaded.map_err(|x| err(&file, x))?;
         net.model.encoder = loaded.encoder;
         net.aux = loaded.aux;
         self.net = Some(net);
@@ -1136,19 +1126,14 @@ impl Trainer {
     /// `cfg` except for `steps` (a run may be extended).
     pub fn resume(cfg: TrainConfig, episodes: &[Episode], dir: &Path) -> Result<Self, FileError> {
         let file = dir.join("state.json");
-        let e = |f: &Path, m: String| FileError {
-            file: f.to_path_buf(),
-            message: m,
-        };
         let state: CheckpointState = read_json(&file)?;
         let mut old = state.config.clone();
         old.steps = cfg.steps;
         if old != cfg {
-            return Err(e(
+            return Err(err(
                 &file,
                 "the checkpoint was written with a different training configuration; \
-                 use the same flags (only --steps may change) or a new --out"
-                    .into(),
+                 use the same flags (only --steps may change) or a new --out",
             ));
         }
         let mut tr = Trainer::new(cfg, episodes);
@@ -1156,12 +1141,12 @@ impl Trainer {
             .net()
             .clone()
             .try_load_file(dir.join("model"))
-            .map_err(|x| e(&dir.join("model"), x.to_string()))?;
+            .map_err(|x| err(&dir.join("model"), x))?;
         tr.net = Some(net);
         let optim = std::mem::replace(&mut tr.optim, AdamWConfig::new().init());
         tr.optim = optim
             .load(dir.join("optim"))
-            .map_err(|x| e(&dir.join("optim"), x.to_string()))?;
+            .map_err(|x| err(&dir.join("optim"), x))?;
         tr.step = state.step;
         tr.rng = state.rng;
         Ok(tr)
