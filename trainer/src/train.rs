@@ -759,7 +759,8 @@ pub struct LogRow {
     pub action_mse: f32,
     /// Gripper BCE.
     pub action_bce: f32,
-    /// Training throughput of this step (frames/s).
+    /// Training throughput of this step: episode frames of its segments per second (padding
+    /// past an episode's end not counted).
     pub frames_per_s: f32,
     /// Weighted auxiliary losses (`LossWeights::target_aux`, `blocks_aux`); 0 when off.
     pub aux: f32,
@@ -840,6 +841,8 @@ pub struct Trainer {
     frozen: Option<Vec<Vec<f32>>>,
     /// The autodiff device.
     pub device: Device,
+    /// Episode frames (padding excluded) in the segments of the steps this process ran.
+    pub frames_trained: u64,
 }
 
 impl Trainer {
@@ -868,6 +871,7 @@ impl Trainer {
             qs,
             frozen: None,
             device,
+            frames_trained: 0,
         }
     }
 
@@ -1048,6 +1052,7 @@ impl Trainer {
             }
             batch.embeddings = Some(e);
         }
+        let frames = batch.valid.iter().filter(|&&v| v).count();
         let net = self.net.take().expect("model present between steps");
         let losses = batch_losses(&net, &batch, cfg, self.step, &mut self.rng, &self.device);
         let total = scalar(&losses.total);
@@ -1066,8 +1071,9 @@ impl Trainer {
             action_bce: losses.action_bce,
             aux: losses.aux,
             score_guard: losses.score_guard,
-            frames_per_s: (batch.b * batch.t) as f32 / t0.elapsed().as_secs_f32().max(1e-6),
+            frames_per_s: frames as f32 / t0.elapsed().as_secs_f32().max(1e-6),
         };
+        self.frames_trained += frames as u64;
         self.step += 1;
         row
     }
@@ -1314,6 +1320,22 @@ mod tests {
         let demo: TrainConfig = serde_json::from_str(&text).unwrap();
         assert_eq!(demo, TrainConfig::recipe(RECIPE_STEPS, 0));
         assert_eq!(demo.spec, ModelSpec::demo());
+    }
+
+    #[test]
+    fn throughput_counts_episode_frames_not_padding() {
+        let _serial = crate::serial_test();
+        let spec = tiny_spec();
+        // 6-tick episodes in 8-frame segments from their start: 2 padded frames per segment.
+        let eps = synthetic_episodes(&spec, 2, 6, 3);
+        let mut cfg = TrainConfig::new(spec, 2, 3);
+        cfg.batch = 2;
+        cfg.segment_frames = 8;
+        cfg.start_prob = 1.0;
+        let mut tr = Trainer::new(cfg, &eps);
+        let rows: Vec<LogRow> = (0..2).map(|_| tr.step(&eps)).collect();
+        assert_eq!(tr.frames_trained, 2 * 2 * 6);
+        assert!(rows.iter().all(|r| r.frames_per_s > 0.0));
     }
 
     #[test]

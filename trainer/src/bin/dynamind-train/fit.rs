@@ -470,8 +470,8 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
     let secs = t0.elapsed().as_secs_f64();
     let trained = cfg.steps - start;
     eprintln!(
-        "done: {trained} steps in {secs:.0} s ({:.1} frames/s) → {}",
-        (trained * cfg.batch * cfg.segment_frames) as f64 / secs.max(1e-9),
+        "done: {trained} steps in {secs:.0} s ({:.1} episode frames/s) → {}",
+        trainer.frames_trained as f64 / secs.max(1e-9),
         a.out.display()
     );
     Ok(())
