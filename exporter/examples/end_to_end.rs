@@ -59,10 +59,7 @@ fn main() -> anyhow::Result<()> {
     );
     let a = spec.action_dim();
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
-    let (mut worst, mut agree, mut ticks) = (0f32, 0usize, 0usize);
-    // The gripper logit's error, and the worst tick of any output (the runtime's demo_bundle test
-    // bounds every output, the logit included).
-    let (mut grip_worst, mut worst_any) = (0f32, (0f32, 0usize, 0usize));
+    let mut e2e = check::EndToEnd::default();
     for e in 0..episodes {
         let text = meta
             .get(&format!("ep{e}.instruction"))
@@ -73,6 +70,7 @@ fn main() -> anyhow::Result<()> {
         let want =
             dynamind_exporter::weights::f32_values(st.tensor(&format!("ep{e}.act.action"))?.data());
         let t_n = images.shape()[0];
+        let mut got = Vec::with_capacity(t_n * a);
         let (mut frames, mut acts, mut dyns) = (
             VecDeque::new(),
             VecDeque::<Vec<f32>>::new(),
@@ -151,32 +149,22 @@ fn main() -> anyhow::Result<()> {
             };
             let action =
                 check::run(&plans[&GraphRole::Act], &spec, GraphRole::Act, &ac_case)?.remove(0);
-            let w_t = &want[t * a..(t + 1) * a];
-            for j in 0..a {
-                let err = (action[j] - w_t[j]).abs();
-                if j < a - 1 {
-                    worst = worst.max(err);
-                } else {
-                    grip_worst = grip_worst.max(err);
-                }
-                if err > worst_any.0 {
-                    worst_any = (err, e, t);
-                }
-            }
-            agree += usize::from((action[a - 1] > 0.0) == (w_t[a - 1] > 0.0));
-            ticks += 1;
+            got.extend_from_slice(&action);
             let mut fed = action.clone();
             fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
             *acts.back_mut().context("ring")? = fed;
         }
+        e2e.add_episode(&want, &got, a);
     }
-    println!(
-        "{:?} bundle, {episodes} episodes, {ticks} ticks: max abs joint-target error {worst:.3e} rad, gripper logit error {grip_worst:.3}, gripper agreement {:.1}%; worst output {:.3} at episode {} tick {}",
-        m.precision,
-        100.0 * agree as f32 / ticks.max(1) as f32,
-        worst_any.0,
-        worst_any.1,
-        worst_any.2
+    let opts = dynamind_exporter::ExportOptions::default();
+    // The runtime's demo_bundle test holds an int8 bundle to these bounds.
+    let failures = e2e.failures(
+        2.0 * opts.int8_max_abs_error,
+        opts.int8_min_gripper_agreement,
     );
+    println!("{:?} bundle: {e2e}", m.precision);
+    for f in &failures {
+        println!("outside the runtime's int8 bounds: {f}");
+    }
     Ok(())
 }

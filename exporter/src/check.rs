@@ -164,3 +164,281 @@ pub fn median_latency_us(
     times.sort_by(f64::total_cmp);
     Ok(times[times.len() / 2])
 }
+
+/// How far a gripper switch of a bundle run end to end may sit from the golden's (ticks).
+///
+/// The arm sees the gripper logit only through its sign (the runtime's safety filter closes fully
+/// at `> 0` and opens fully otherwise), and the logit swings through its whole range within a tick
+/// or two at a grasp or a release, so a switch one tick early or late is a logit error of that
+/// whole swing at one tick while every command but that one is the same. End to end the
+/// gripper is therefore held to its switch timing at the switches and to the logit's value
+/// everywhere else: see [`EndToEnd`].
+pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
+
+/// A bundle's actions on whole golden episodes, tick by tick, against the golden's (the bundle's
+/// own outputs fed back through the rings, as the runtime runs it), split into what the arm
+/// acts on:
+/// - joint targets: the largest absolute error over every tick;
+/// - gripper switches (where the decision `logit > 0` changes, from open before the first tick):
+///   the bundle must switch as often as the golden in every episode, each switch at most
+///   [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`] from the golden's matching one;
+/// - the gripper logit: the largest absolute error over the *steady* ticks, those with no switch
+///   of either sequence within one tick (at a switch the timing bound above applies instead);
+/// - gripper agreement: the fraction of ticks whose decision matches.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct EndToEnd {
+    /// Episodes and ticks compared.
+    pub episodes: usize,
+    /// Ticks compared.
+    pub ticks: usize,
+    /// Largest joint-target error (rad), with its (episode, tick).
+    pub joint_max_abs: (f32, usize, usize),
+    /// Largest gripper-logit error at a steady tick, with its (episode, tick).
+    pub steady_logit_max_abs: (f32, usize, usize),
+    /// Largest gripper-logit error at any tick (switches included), with its (episode, tick).
+    pub logit_max_abs: (f32, usize, usize),
+    /// Ticks whose gripper decision matches the golden's.
+    pub agreeing_ticks: usize,
+    /// Golden gripper switches, over all episodes.
+    pub switches: usize,
+    /// Matched switches at a different tick than the golden's: (episode, golden tick, bundle tick).
+    pub moved_switches: Vec<(usize, usize, usize)>,
+    /// Largest distance (ticks) between a golden switch and the bundle's matching one.
+    pub max_switch_shift: usize,
+    /// Episodes whose switch counts differ: (episode, golden switches, bundle switches).
+    pub unmatched: Vec<(usize, usize, usize)>,
+}
+
+/// Ticks at which the gripper decision (`logit > 0`) changes, starting open.
+fn gripper_switches(logits: impl Iterator<Item = f32>) -> Vec<usize> {
+    let mut closed = false;
+    let mut at = Vec::new();
+    for (t, l) in logits.enumerate() {
+        if (l > 0.0) != closed {
+            closed = !closed;
+            at.push(t);
+        }
+    }
+    at
+}
+
+impl EndToEnd {
+    /// Adds one episode: `golden` and `got` are its actions, tick-major, `action_dim` values per
+    /// tick (joint targets, then the gripper logit). A non-finite output counts as infinite error.
+    pub fn add_episode(&mut self, golden: &[f32], got: &[f32], action_dim: usize) {
+        let e = self.episodes;
+        let a = action_dim.max(1);
+        let ticks = golden.len().min(got.len()) / a;
+        let logit = |v: &[f32], t: usize| v[t * a + a - 1];
+        let (sw_g, sw_b) = (
+            gripper_switches((0..ticks).map(|t| logit(golden, t))),
+            gripper_switches((0..ticks).map(|t| logit(got, t))),
+        );
+        let near_switch = |t: usize| sw_g.iter().chain(&sw_b).any(|&s| s.abs_diff(t) <= 1);
+        let worse = |slot: &mut (f32, usize, usize), err: f32, t: usize| {
+            if err > slot.0 {
+                *slot = (err, e, t);
+            }
+        };
+        for t in 0..ticks {
+            for j in 0..a {
+                let (g, b) = (golden[t * a + j], got[t * a + j]);
+                let err = if b.is_finite() {
+                    (b - g).abs()
+                } else {
+                    f32::INFINITY
+                };
+                if j + 1 < a {
+                    worse(&mut self.joint_max_abs, err, t);
+                } else {
+                    worse(&mut self.logit_max_abs, err, t);
+                    if !near_switch(t) {
+                        worse(&mut self.steady_logit_max_abs, err, t);
+                    }
+                    self.agreeing_ticks += usize::from((b > 0.0) == (g > 0.0));
+                }
+            }
+        }
+        self.switches += sw_g.len();
+        if sw_g.len() == sw_b.len() {
+            for (g, b) in sw_g.iter().zip(&sw_b) {
+                let d = g.abs_diff(*b);
+                if d > 0 {
+                    self.moved_switches.push((e, *g, *b));
+                }
+                self.max_switch_shift = self.max_switch_shift.max(d);
+            }
+        } else {
+            self.unmatched.push((e, sw_g.len(), sw_b.len()));
+        }
+        self.episodes += 1;
+        self.ticks += ticks;
+    }
+
+    /// Fraction of ticks whose gripper decision matches the golden's.
+    pub fn gripper_agreement(&self) -> f32 {
+        self.agreeing_ticks as f32 / self.ticks.max(1) as f32
+    }
+
+    /// Every failed bound, in words (empty: within all of them): joint targets and the steady
+    /// gripper logit within `max_abs`, agreement at least `min_agreement`, every golden switch
+    /// matched within [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`].
+    pub fn failures(&self, max_abs: f32, min_agreement: f32) -> Vec<String> {
+        let mut out = Vec::new();
+        // Written so that a NaN error fails too.
+        let over = |v: f32| v.is_nan() || v > max_abs;
+        let (j, je, jt) = self.joint_max_abs;
+        if over(j) {
+            out.push(format!(
+                "joint-target error {j} rad at episode {je} tick {jt} (bound {max_abs})"
+            ));
+        }
+        let (l, le, lt) = self.steady_logit_max_abs;
+        if over(l) {
+            out.push(format!(
+                "gripper logit error {l} at episode {le} tick {lt}, no switch within a tick (bound {max_abs})"
+            ));
+        }
+        if self.gripper_agreement() < min_agreement {
+            out.push(format!(
+                "gripper agreement {} (bound {min_agreement})",
+                self.gripper_agreement()
+            ));
+        }
+        for (e, g, b) in &self.unmatched {
+            out.push(format!(
+                "episode {e}: the golden switches the gripper {g} times, the bundle {b} times"
+            ));
+        }
+        if self.max_switch_shift > MAX_GRIPPER_SWITCH_SHIFT_TICKS {
+            out.push(format!(
+                "a gripper switch moved {} ticks (bound {MAX_GRIPPER_SWITCH_SHIFT_TICKS})",
+                self.max_switch_shift
+            ));
+        }
+        out
+    }
+}
+
+impl std::fmt::Display for EndToEnd {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (j, je, jt) = self.joint_max_abs;
+        let (s, se, st) = self.steady_logit_max_abs;
+        let (l, le, lt) = self.logit_max_abs;
+        write!(
+            f,
+            "{} episodes, {} ticks: joint-target error {j:.3e} rad (episode {je} tick {jt}); \
+             gripper logit error {s:.3} at steady ticks (episode {se} tick {st}), {l:.3} at any \
+             (episode {le} tick {lt}); agreement {:.1}%; {} golden switches, moved (episode, \
+             golden tick, bundle tick) {:?}, {} episode(s) with a missing or extra switch",
+            self.episodes,
+            self.ticks,
+            100.0 * self.gripper_agreement(),
+            self.switches,
+            self.moved_switches,
+            self.unmatched.len()
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Actions with two joints (held at 0.1, 0.2 rad) and the given gripper logits.
+    fn actions(logits: &[f32]) -> Vec<f32> {
+        logits.iter().flat_map(|&l| [0.1, 0.2, l]).collect()
+    }
+
+    const GOLDEN: [f32; 10] = [-6.0, -6.0, -5.0, -3.0, 3.0, 6.0, 6.0, 6.0, -3.0, -6.0];
+
+    #[test]
+    fn switches_are_counted_from_an_open_gripper() {
+        assert_eq!(gripper_switches(GOLDEN.into_iter()), vec![4, 8]);
+        assert_eq!(gripper_switches([1.0, 1.0, -1.0].into_iter()), vec![0, 2]);
+        assert!(
+            gripper_switches([0.0, -1.0].into_iter()).is_empty(),
+            "0 is open"
+        );
+    }
+
+    #[test]
+    fn identical_actions_are_within_every_bound() {
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&GOLDEN), 3);
+        assert_eq!((e.ticks, e.switches, e.moved_switches.len()), (10, 2, 0));
+        assert_eq!(e.gripper_agreement(), 1.0);
+        assert!(e.failures(0.5, 0.9).is_empty());
+    }
+
+    /// The bundle closes one tick late: a logit error of 5 at the golden's switch tick, which the
+    /// timing bound covers; the steady ticks' error (0.4 at tick 1) is what the value bound sees.
+    #[test]
+    fn a_switch_one_tick_late_is_bounded_by_timing_not_by_its_logit_error() {
+        let mut got = GOLDEN;
+        got[4] = -2.0;
+        got[1] = -5.6;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(
+            (e.moved_switches.clone(), e.max_switch_shift),
+            (vec![(0, 4, 5)], 1)
+        );
+        assert_eq!(e.logit_max_abs, (5.0, 0, 4));
+        assert!((e.steady_logit_max_abs.0 - 0.4).abs() < 1e-6);
+        assert_eq!(e.steady_logit_max_abs.2, 1);
+        assert_eq!(e.agreeing_ticks, 9);
+        assert!(
+            e.failures(0.5, 0.9).is_empty(),
+            "{:?}",
+            e.failures(0.5, 0.9)
+        );
+        // The same error on a steady tick fails the value bound.
+        assert_eq!(e.failures(0.3, 0.9).len(), 1);
+    }
+
+    #[test]
+    fn a_switch_two_ticks_late_fails() {
+        let mut got = GOLDEN;
+        (got[4], got[5]) = (-2.0, -1.0);
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(e.max_switch_shift, 2);
+        let f = e.failures(0.5, 0.0);
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert!(f[0].contains("moved 2 ticks"), "{f:?}");
+    }
+
+    /// A brief flip and back (a release and re-grasp the golden never makes) is two extra switches,
+    /// whatever its timing.
+    #[test]
+    fn a_spurious_flip_is_an_extra_switch() {
+        let mut got = GOLDEN;
+        got[6] = -0.1;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(e.unmatched, vec![(0, 2, 4)]);
+        assert_eq!(e.failures(10.0, 0.0).len(), 1);
+        // A missing release likewise.
+        let mut held = GOLDEN;
+        (held[8], held[9]) = (6.0, 6.0);
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&held), 3);
+        assert_eq!(e.unmatched, vec![(0, 2, 1)], "{e}");
+    }
+
+    #[test]
+    fn joint_errors_and_nans_fail_the_value_bound() {
+        let mut got = actions(&GOLDEN);
+        got[3 * 7] += 0.6;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &got, 3);
+        assert_eq!((e.joint_max_abs.1, e.joint_max_abs.2), (0, 7));
+        assert_eq!(e.failures(0.5, 0.9).len(), 1);
+        got[3 * 7] = f32::NAN;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &got, 3);
+        assert_eq!(e.joint_max_abs.0, f32::INFINITY);
+        assert_eq!(e.failures(0.5, 0.9).len(), 1);
+    }
+}

@@ -1,11 +1,12 @@
 //! The committed demo bundles against the trainer's own golden file (burn's forward, copied from
 //! runs/demo into runtime/bundles/ when the bundles were made):
-//! the engine's actions on the golden episodes match within 1e-4 (fp32) and within the exporter's
-//! int8 gate (int8). Both bundles and runs/demo are committed; a missing one is a failure, not a
+//! the engine's actions on the golden episodes match within 1e-4 (fp32) and, int8, within twice
+//! the exporter's per-graph gate with each gripper switch at most a tick from the golden's. Both bundles and runs/demo are committed; a missing one is a failure, not a
 //! skip (regenerate with scripts/make-demo-bundle.sh).
 
 mod common;
 
+use dynamind_exporter::check::EndToEnd;
 use dynamind_firmware_config::model::Precision;
 use dynamind_runtime::engine::Engine;
 use std::path::{Path, PathBuf};
@@ -17,7 +18,9 @@ fn repo() -> PathBuf {
         .to_path_buf()
 }
 
-fn max_error(bundle: &Path) -> (Precision, f32, f32) {
+/// The engine's actions on the golden episodes (its own outputs fed back through its rings)
+/// against the trainer's, tick by tick.
+fn end_to_end(bundle: &Path) -> (Precision, EndToEnd) {
     assert!(
         bundle.join("manifest.json").exists(),
         "{} missing: run scripts/make-demo-bundle.sh",
@@ -28,60 +31,66 @@ fn max_error(bundle: &Path) -> (Precision, f32, f32) {
     let episodes = common::golden_file(&repo().join("runtime/bundles/golden.safetensors"));
     let mut engine = Engine::load(bundle).unwrap();
     let a = engine.action_dim();
-    let (mut worst, mut grip_agree, mut n) = (0.0f32, 0usize, 0usize);
+    let mut e2e = EndToEnd::default();
     for ep in &episodes {
         engine.reset(&ep.instruction).unwrap();
-        for (img, want) in ep.images.iter().zip(&ep.actions) {
-            let got = engine.step(img).unwrap();
-            for (g, w) in got.iter().zip(want) {
-                worst = worst.max((g - w).abs());
-            }
-
-            grip_agree += usize::from((got[a - 1] > 0.0) == (want[a - 1] > 0.0));
-            n += 1;
+        let (mut got, mut want) = (Vec::new(), Vec::new());
+        for (img, w) in ep.images.iter().zip(&ep.actions) {
+            got.extend_from_slice(engine.step(img).unwrap());
+            want.extend_from_slice(w);
         }
+        e2e.add_episode(&want, &got, a);
     }
-    (engine.precision(), worst, grip_agree as f32 / n as f32)
+    println!("{}: {e2e}", bundle.display());
+    (engine.precision(), e2e)
 }
 
 #[test]
 fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
-    let (p, err, _) = max_error(&repo().join("runtime/bundles/demo-fp32"));
+    let (p, e2e) = end_to_end(&repo().join("runtime/bundles/demo-fp32"));
     assert_eq!(p, Precision::Fp32);
-    assert!(
-        err <= 1e-4,
-        "max abs action error {err} vs runs/demo/golden.safetensors"
-    );
+    // Every output at every tick, switches included: fp32 has no timing slack.
+    for (err, what) in [
+        (e2e.joint_max_abs.0, "joint"),
+        (e2e.logit_max_abs.0, "gripper logit"),
+    ] {
+        assert!(
+            err <= 1e-4,
+            "max abs {what} error {err} vs runtime/bundles/golden.safetensors"
+        );
+    }
 }
 
 /// The exporter gates each int8 graph on the golden *inputs* (max abs error ≤ 0.25 per output,
 /// gripper agreement ≥ 0.9). Run as an engine, each tick's int8 embeddings, dynamics and goal feed
-/// the next ticks, so the error compounds through the rings. The bound is on every action output,
-/// joint targets (rad) and the gripper logit alike; measured: 0.372 with the first runs/demo model,
-/// 0.166 with the second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125
-/// rad) and 0.581 with e53 before the exporter gave FiLM's conv outputs per-channel scales and
-/// spread its calibration frames; with them e53 measured 0.368 (the gripper logit; joints 0.068
-/// rad). The current model (the frozen-encoder recipe) measured 7.04 with the keypoint head's fc
-/// in u8 (its gripper logit crossed 0 a tick early near a grasp: 0.6 off before it flipped) and
-/// measures 0.277 with that fc in f32 (the gripper logit; joints 0.037 rad), gripper agreement
-/// 100 %.
-/// This test holds the gripper to the exporter's gate and the end-to-end error to twice the
-/// per-graph gate; closed-loop success (dynamind demo vs dynamind-train eval) is the real criterion.
+/// the next ticks, so the error compounds through the rings. Bounds (`check::EndToEnd`): joint
+/// targets and the gripper logit within twice the per-graph gate, agreement within the exporter's
+/// gate, and every gripper switch of the golden made, none added, each at most
+/// `MAX_GRIPPER_SWITCH_SHIFT_TICKS` (1) from the golden's. The logit's value bound holds on the
+/// ticks with no switch within a tick; at a switch the logit swings its whole range in a tick, so a
+/// switch one tick late was a logit error of ≈ 6 under the old every-tick bound (the 64-frame
+/// model of session 25: 5.84 at one tick) while the arm's commands differed at that tick only.
+/// Measured with every-tick logit bound: 0.372 with the first runs/demo model, 0.166 with the
+/// second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125 rad) and 0.581
+/// with e53 before the exporter gave FiLM's conv outputs per-channel scales and spread its
+/// calibration frames; with them e53 measured 0.368 (the gripper logit; joints 0.068 rad). The
+/// frozen-encoder recipe measured 7.04 with the keypoint head's fc in u8 (its gripper logit
+/// crossed 0 a tick early near a grasp: 0.6 off before it flipped) and 0.277 with that fc in f32
+/// (the gripper logit; joints 0.037 rad), gripper agreement 100 %.
+/// Closed-loop success (dynamind demo vs dynamind-train eval) is the real criterion.
 #[test]
 fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {
-    let (p, err, grip) = max_error(&repo().join("runtime/bundles/demo-int8"));
+    let (p, e2e) = end_to_end(&repo().join("runtime/bundles/demo-int8"));
     assert_eq!(p, Precision::Int8);
     let opts = dynamind_exporter::ExportOptions::default();
-    println!(
-        "int8 demo bundle vs trainer golden (engine, end to end): max abs action error {err}, gripper agreement {grip}"
+    let failures = e2e.failures(
+        2.0 * opts.int8_max_abs_error,
+        opts.int8_min_gripper_agreement,
     );
+    assert!(failures.is_empty(), "{failures:#?}\n{e2e}");
     assert!(
-        grip >= opts.int8_min_gripper_agreement,
-        "gripper agreement {grip}"
-    );
-    assert!(
-        err <= 2.0 * opts.int8_max_abs_error,
-        "max abs action error {err}"
+        e2e.switches > 0,
+        "the golden episodes exercise the gripper: {e2e}"
     );
 }
 
