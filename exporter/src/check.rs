@@ -165,7 +165,8 @@ pub fn median_latency_us(
     Ok(times[times.len() / 2])
 }
 
-/// How far a gripper switch of a bundle run end to end may sit from the golden's (ticks).
+/// How far a gripper switch of a bundle run end to end may sit from the golden's (ticks; a tick is
+/// 50 ms at the demo arm's 20 Hz).
 ///
 /// The arm sees the gripper logit only through its sign (the runtime's safety filter closes fully
 /// at `> 0` and opens fully otherwise), and the logit swings through its whole range within a tick
