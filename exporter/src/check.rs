@@ -208,6 +208,8 @@ pub struct EndToEnd {
     pub max_switch_shift: usize,
     /// Episodes whose switch counts differ: (episode, golden switches, bundle switches).
     pub unmatched: Vec<(usize, usize, usize)>,
+    /// Bundle outputs that were NaN or infinite (the runtime holds the arm on one), any tick.
+    pub non_finite: usize,
 }
 
 /// Ticks at which the gripper decision (`logit > 0`) changes, starting open.
@@ -247,6 +249,7 @@ impl EndToEnd {
                 let err = if b.is_finite() {
                     (b - g).abs()
                 } else {
+                    self.non_finite += 1;
                     f32::INFINITY
                 };
                 if j + 1 < a {
@@ -281,13 +284,16 @@ impl EndToEnd {
         self.agreeing_ticks as f32 / self.ticks.max(1) as f32
     }
 
-    /// Every failed bound, in words (empty: within all of them): joint targets and the steady
-    /// gripper logit within `max_abs`, agreement at least `min_agreement`, every golden switch
+    /// Every failed bound, in words (empty: within all of them): no NaN or infinite output, joint
+    /// targets and the steady gripper logit within `max_abs`, agreement at least `min_agreement`, every golden switch
     /// matched within [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`].
     pub fn failures(&self, max_abs: f32, min_agreement: f32) -> Vec<String> {
         let mut out = Vec::new();
         // Written so that a NaN error fails too.
         let over = |v: f32| v.is_nan() || v > max_abs;
+        if self.non_finite > 0 {
+            out.push(format!("{} NaN or infinite outputs", self.non_finite));
+        }
         let (j, je, jt) = self.joint_max_abs;
         if over(j) {
             out.push(format!(
@@ -331,13 +337,15 @@ impl std::fmt::Display for EndToEnd {
             "{} episodes, {} ticks: joint-target error {j:.3e} rad (episode {je} tick {jt}); \
              gripper logit error {s:.3} at steady ticks (episode {se} tick {st}), {l:.3} at any \
              (episode {le} tick {lt}); agreement {:.1}%; {} golden switches, moved (episode, \
-             golden tick, bundle tick) {:?}, {} episode(s) with a missing or extra switch",
+             golden tick, bundle tick) {:?}, {} episode(s) with a missing or extra switch, {} \
+             non-finite outputs",
             self.episodes,
             self.ticks,
             100.0 * self.gripper_agreement(),
             self.switches,
             self.moved_switches,
-            self.unmatched.len()
+            self.unmatched.len(),
+            self.non_finite
         )
     }
 }
@@ -440,6 +448,20 @@ mod tests {
         let mut e = EndToEnd::default();
         e.add_episode(&actions(&GOLDEN), &got, 3);
         assert_eq!(e.joint_max_abs.0, f32::INFINITY);
-        assert_eq!(e.failures(0.5, 0.9).len(), 1);
+        assert_eq!(e.failures(0.5, 0.9).len(), 2, "{e}");
+    }
+
+    /// A NaN logit beside a switch decides "open" like the golden there and is off the steady
+    /// ticks, yet it fails: the runtime would hold the arm on it.
+    #[test]
+    fn a_nan_logit_at_a_switch_fails() {
+        let mut got = GOLDEN;
+        got[3] = f32::NAN;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert!(e.unmatched.is_empty() && e.moved_switches.is_empty(), "{e}");
+        assert_eq!(e.steady_logit_max_abs.0, 0.0);
+        let f = e.failures(0.5, 0.9);
+        assert_eq!(f, vec!["1 NaN or infinite outputs".to_string()]);
     }
 }

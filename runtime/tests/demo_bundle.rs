@@ -63,8 +63,8 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 
 /// The exporter gates each int8 graph on the golden *inputs* (max abs error ≤ 0.25 per output,
 /// gripper agreement ≥ 0.9). Run as an engine, each tick's int8 embeddings, dynamics and goal feed
-/// the next ticks, so the error compounds through the rings. Bounds (`check::EndToEnd`): joint
-/// targets and the gripper logit within twice the per-graph gate, agreement within the exporter's
+/// the next ticks, so the error compounds through the rings. Bounds (`check::EndToEnd`): no NaN
+/// or infinite output, joint targets and the gripper logit within twice the per-graph gate, agreement within the exporter's
 /// gate, and every gripper switch of the golden made, none added, each at most
 /// `MAX_GRIPPER_SWITCH_SHIFT_TICKS` (1) from the golden's. The logit's value bound holds on the
 /// ticks with no switch within a tick; at a switch the logit swings its whole range in a tick, so a
