@@ -1,8 +1,9 @@
 //! The committed demo bundles against the trainer's own golden file (burn's forward, copied from
 //! runs/demo into runtime/bundles/ when the bundles were made):
 //! the engine's actions on the golden episodes match within 1e-4 (fp32) and, int8, within twice
-//! the exporter's per-graph gate with each gripper switch at most a tick from the golden's. Both bundles and runs/demo are committed; a missing one is a failure, not a
-//! skip (regenerate with scripts/make-demo-bundle.sh).
+//! the exporter's per-graph gate with each gripper switch at most a tick from the golden's. Both
+//! bundles and runs/demo are committed; a missing one is a failure, not a skip (regenerate with
+//! scripts/make-demo-bundle.sh).
 
 mod common;
 
@@ -64,12 +65,13 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 /// The exporter gates each int8 graph on the golden *inputs* (max abs error ≤ 0.25 per output,
 /// gripper agreement ≥ 0.9). Run as an engine, each tick's int8 embeddings, dynamics and goal feed
 /// the next ticks, so the error compounds through the rings. Bounds (`check::EndToEnd`): no NaN
-/// or infinite output, joint targets and the gripper logit within twice the per-graph gate, agreement within the exporter's
-/// gate, and every gripper switch of the golden made, none added, each at most
-/// `MAX_GRIPPER_SWITCH_SHIFT_TICKS` (1) from the golden's. The logit's value bound holds on the
-/// ticks with no switch within a tick; at a switch the logit swings its whole range in a tick, so a
-/// switch one tick late was a logit error of ≈ 6 under the old every-tick bound (the 64-frame
-/// model of session 25: 5.84 at one tick) while the arm's commands differed at that tick only.
+/// or infinite output, joint targets and the gripper logit within twice the per-graph gate,
+/// agreement within the exporter's gate, and every gripper switch of the golden made, none added,
+/// each at most `MAX_GRIPPER_SWITCH_SHIFT_TICKS` (1) from the golden's. The logit's value bound
+/// holds on the ticks with no switch within a tick; at a switch the logit swings its whole range in
+/// a tick, so a switch one tick off was a logit error of ≈ 6 under the old every-tick bound (the
+/// 64-frame model of session 25, a tick early: 5.84) while the arm's commands differed at that
+/// tick only.
 /// Measured with every-tick logit bound: 0.372 with the first runs/demo model, 0.166 with the
 /// second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125 rad) and 0.581
 /// with e53 before the exporter gave FiLM's conv outputs per-channel scales and spread its
