@@ -156,12 +156,7 @@ fn main() -> anyhow::Result<()> {
         }
         e2e.add_episode(&want, &got, a);
     }
-    let opts = dynamind_exporter::ExportOptions::default();
-    // The runtime's demo_bundle test holds an int8 bundle to these bounds.
-    let failures = e2e.failures(
-        2.0 * opts.int8_max_abs_error,
-        opts.int8_min_gripper_agreement,
-    );
+    let failures = e2e.int8_failures(&dynamind_exporter::ExportOptions::default());
     println!("{:?} bundle: {e2e}", m.precision);
     for f in &failures {
         println!("outside the runtime's int8 bounds: {f}");

@@ -72,6 +72,22 @@ pub fn run(
         .collect()
 }
 
+/// `|got − want|`, infinite where `got` is NaN or infinite, so that a bound compared with `>`
+/// refuses it.
+fn abs_error(got: f32, want: f32) -> f32 {
+    if got.is_finite() {
+        (got - want).abs()
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// The gripper decision an action's logit stands for: `> 0` closes (the runtime's safety filter
+/// closes fully there and opens fully otherwise).
+fn closes(logit: f32) -> bool {
+    logit > 0.0
+}
+
 /// Error statistics of one output over all cases.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OutputError {
@@ -109,11 +125,7 @@ pub fn parity(
         for (o, (g, want)) in got.iter().zip(&case.outputs).enumerate() {
             for (a, b) in g.iter().zip(want) {
                 // A NaN must fail the gate, so it counts as infinite error.
-                let d = if a.is_finite() {
-                    (a - b).abs()
-                } else {
-                    f32::INFINITY
-                };
+                let d = abs_error(*a, *b);
                 max[o] = max[o].max(d);
                 sum[o] += f64::from(d);
                 count[o] += 1;
@@ -124,7 +136,7 @@ pub fn parity(
                 got[0].last().copied().unwrap_or(0.0),
                 case.outputs[0].last().copied().unwrap_or(0.0),
             );
-            agree += usize::from((g > 0.0) == (w > 0.0));
+            agree += usize::from(closes(g) == closes(w));
         }
     }
     Ok(Parity {
@@ -188,7 +200,7 @@ pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
 /// - gripper agreement: the fraction of ticks whose decision matches.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct EndToEnd {
-    /// Episodes and ticks compared.
+    /// Episodes compared.
     pub episodes: usize,
     /// Ticks compared.
     pub ticks: usize,
@@ -217,7 +229,7 @@ fn gripper_switches(logits: impl Iterator<Item = f32>) -> Vec<usize> {
     let mut closed = false;
     let mut at = Vec::new();
     for (t, l) in logits.enumerate() {
-        if (l > 0.0) != closed {
+        if closes(l) != closed {
             closed = !closed;
             at.push(t);
         }
@@ -246,12 +258,8 @@ impl EndToEnd {
         for t in 0..ticks {
             for j in 0..a {
                 let (g, b) = (golden[t * a + j], got[t * a + j]);
-                let err = if b.is_finite() {
-                    (b - g).abs()
-                } else {
-                    self.non_finite += 1;
-                    f32::INFINITY
-                };
+                self.non_finite += usize::from(!b.is_finite());
+                let err = abs_error(b, g);
                 if j + 1 < a {
                     worse(&mut self.joint_max_abs, err, t);
                 } else {
@@ -259,7 +267,7 @@ impl EndToEnd {
                     if !near_switch(t) {
                         worse(&mut self.steady_logit_max_abs, err, t);
                     }
-                    self.agreeing_ticks += usize::from((b > 0.0) == (g > 0.0));
+                    self.agreeing_ticks += usize::from(closes(b) == closes(g));
                 }
             }
         }
@@ -279,14 +287,24 @@ impl EndToEnd {
         self.ticks += ticks;
     }
 
+    /// [`Self::failures`] at the end-to-end bounds of an int8 bundle exported with `opts`: values
+    /// within twice the per-graph gate (the error compounds through the rings), agreement within
+    /// the per-graph gate. The runtime's `tests/demo_bundle.rs` holds the demo bundle to these.
+    pub fn int8_failures(&self, opts: &crate::ExportOptions) -> Vec<String> {
+        self.failures(
+            2.0 * opts.int8_max_abs_error,
+            opts.int8_min_gripper_agreement,
+        )
+    }
+
     /// Fraction of ticks whose gripper decision matches the golden's.
     pub fn gripper_agreement(&self) -> f32 {
         self.agreeing_ticks as f32 / self.ticks.max(1) as f32
     }
 
     /// Every failed bound, in words (empty: within all of them): no NaN or infinite output, joint
-    /// targets and the steady gripper logit within `max_abs`, agreement at least `min_agreement`, every golden switch
-    /// matched within [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`].
+    /// targets and the steady gripper logit within `max_abs`, agreement at least
+    /// `min_agreement`, every golden switch matched within [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`].
     pub fn failures(&self, max_abs: f32, min_agreement: f32) -> Vec<String> {
         let mut out = Vec::new();
         // Written so that a NaN error fails too.

@@ -84,11 +84,7 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {
     let (p, e2e) = end_to_end(&repo().join("runtime/bundles/demo-int8"));
     assert_eq!(p, Precision::Int8);
-    let opts = dynamind_exporter::ExportOptions::default();
-    let failures = e2e.failures(
-        2.0 * opts.int8_max_abs_error,
-        opts.int8_min_gripper_agreement,
-    );
+    let failures = e2e.int8_failures(&dynamind_exporter::ExportOptions::default());
     assert!(failures.is_empty(), "{failures:#?}\n{e2e}");
     assert!(
         e2e.switches > 0,
