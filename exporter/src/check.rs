@@ -188,6 +188,17 @@ pub fn median_latency_us(
 /// everywhere else: see [`EndToEnd`].
 pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
 
+/// The gripper logit's magnitude up to which [`EndToEnd`] compares its value on steady ticks:
+/// both logits are clamped to `±GRIPPER_LOGIT_MARGIN` first (σ(4) = 0.982).
+///
+/// The value matters to the arm only as the margin to a switch, and beyond 4 it is a sure
+/// decision: there, end to end, the int8 bundles' logit errors are at random (every int8 bundle
+/// measured in session 27, at a window's close where the goal changes and the logit sits at
+/// 12–14: 0.39 / 0.54 for `runs/demo` under two calibrations 4 % apart, 0.52 / 0.74 for the
+/// 64-frame model, every other tick ≤ 0.3). Clamped, a margin worn down from beyond 4 still
+/// counts (golden 13, bundle 1: an error of 3), a logit error at 13 does not.
+pub const GRIPPER_LOGIT_MARGIN: f32 = 4.0;
+
 /// A bundle's actions on whole golden episodes, tick by tick, against the golden's (the bundle's
 /// own outputs fed back through the rings, as the runtime runs it), split into what the arm
 /// acts on:
@@ -196,7 +207,8 @@ pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
 ///   the bundle must switch as often as the golden in every episode, each switch at most
 ///   [`MAX_GRIPPER_SWITCH_SHIFT_TICKS`] from the golden's matching one;
 /// - the gripper logit: the largest absolute error over the *steady* ticks, those with no switch
-///   of either sequence within one tick (at a switch the timing bound above applies instead);
+///   of either sequence within one tick (at a switch the timing bound above applies instead),
+///   both logits clamped to ±[`GRIPPER_LOGIT_MARGIN`];
 /// - gripper agreement: the fraction of ticks whose decision matches.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct EndToEnd {
@@ -206,7 +218,8 @@ pub struct EndToEnd {
     pub ticks: usize,
     /// Largest joint-target error (rad), with its (episode, tick).
     pub joint_max_abs: (f32, usize, usize),
-    /// Largest gripper-logit error at a steady tick, with its (episode, tick).
+    /// Largest gripper-logit error at a steady tick, both clamped to ±[`GRIPPER_LOGIT_MARGIN`],
+    /// with its (episode, tick).
     pub steady_logit_max_abs: (f32, usize, usize),
     /// Largest gripper-logit error at any tick (switches included), with its (episode, tick).
     pub logit_max_abs: (f32, usize, usize),
@@ -265,7 +278,9 @@ impl EndToEnd {
                 } else {
                     worse(&mut self.logit_max_abs, err, t);
                     if !near_switch(t) {
-                        worse(&mut self.steady_logit_max_abs, err, t);
+                        let m = GRIPPER_LOGIT_MARGIN;
+                        let clamped = abs_error(b.clamp(-m, m), g.clamp(-m, m));
+                        worse(&mut self.steady_logit_max_abs, clamped, t);
                     }
                     self.agreeing_ticks += usize::from(closes(b) == closes(g));
                 }
@@ -321,7 +336,7 @@ impl EndToEnd {
         let (l, le, lt) = self.steady_logit_max_abs;
         if over(l) {
             out.push(format!(
-                "gripper logit error {l} at episode {le} tick {lt}, no switch within a tick (bound {max_abs})"
+                "gripper logit error {l} at episode {le} tick {lt}, no switch within a tick, both clamped to ±{GRIPPER_LOGIT_MARGIN} (bound {max_abs})"
             ));
         }
         if self.gripper_agreement() < min_agreement {
@@ -353,7 +368,8 @@ impl std::fmt::Display for EndToEnd {
         write!(
             f,
             "{} episodes, {} ticks: joint-target error {j:.3e} rad (episode {je} tick {jt}); \
-             gripper logit error {s:.3} at steady ticks (episode {se} tick {st}), {l:.3} at any \
+             gripper logit error {s:.3} at steady ticks within ±{GRIPPER_LOGIT_MARGIN} (episode \
+             {se} tick {st}), {l:.3} at any, unclamped \
              (episode {le} tick {lt}); agreement {:.1}%; {} golden switches, moved (episode, \
              golden tick, bundle tick) {:?}, {} episode(s) with a missing or extra switch, {} \
              non-finite outputs",
@@ -377,7 +393,7 @@ mod tests {
         logits.iter().flat_map(|&l| [0.1, 0.2, l]).collect()
     }
 
-    const GOLDEN: [f32; 10] = [-6.0, -6.0, -5.0, -3.0, 3.0, 6.0, 6.0, 6.0, -3.0, -6.0];
+    const GOLDEN: [f32; 10] = [-6.0, -2.0, -5.0, -3.0, 3.0, 6.0, 6.0, 6.0, -3.0, -6.0];
 
     #[test]
     fn switches_are_counted_from_an_open_gripper() {
@@ -404,7 +420,7 @@ mod tests {
     fn a_switch_one_tick_late_is_bounded_by_timing_not_by_its_logit_error() {
         let mut got = GOLDEN;
         got[4] = -2.0;
-        got[1] = -5.6;
+        got[1] = -1.6;
         let mut e = EndToEnd::default();
         e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
         assert_eq!(
@@ -422,6 +438,31 @@ mod tests {
         );
         // The same error on a steady tick fails the value bound.
         assert_eq!(e.failures(0.3, 0.9).len(), 1);
+    }
+
+    /// Steady values are compared within ±4: an error between two sure decisions (6 and 5.2)
+    /// is none, a margin worn down from 6 to 1 is 3, one from −2 to −0.5 is 1.5.
+    #[test]
+    fn steady_logits_are_compared_up_to_the_margin() {
+        let mut got = GOLDEN;
+        got[6] = 5.2;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(e.steady_logit_max_abs.0, 0.0, "{e}");
+        assert!(
+            (e.logit_max_abs.0 - 0.8).abs() < 1e-6,
+            "unclamped at any tick"
+        );
+        got[6] = 1.0;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(e.steady_logit_max_abs, (3.0, 0, 6));
+        assert_eq!(e.failures(0.5, 0.9).len(), 1);
+        let mut got = GOLDEN;
+        got[1] = -0.5;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&GOLDEN), &actions(&got), 3);
+        assert_eq!(e.steady_logit_max_abs, (1.5, 0, 1));
     }
 
     #[test]

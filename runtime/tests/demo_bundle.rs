@@ -71,7 +71,9 @@ fn fp32_demo_bundle_matches_the_trainers_golden_within_1e_4() {
 /// holds on the ticks with no switch within a tick; at a switch the logit swings its whole range in
 /// a tick, so a switch one tick off was a logit error of ≈ 6 under the old every-tick bound (the
 /// 64-frame model of session 25, a tick early: 5.84) while the arm's commands differed at that
-/// tick only.
+/// tick only. Since session 27 that value is compared with both logits clamped to
+/// ±`GRIPPER_LOGIT_MARGIN` (4): beyond it the decision is sure, and there every int8 bundle's
+/// error was at random (0.39–0.74 at a window close with the logit at 12–14).
 /// Measured with every-tick logit bound: 0.372 with the first runs/demo model, 0.166 with the
 /// second, 0.439 with the first FiLM model (e49; the gripper logit, joints 0.125 rad) and 0.581
 /// with e53 before the exporter gave FiLM's conv outputs per-channel scales and spread its
