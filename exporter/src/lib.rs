@@ -105,6 +105,10 @@
 //! | | reason | 3.6e-7 | 2.9e-2 | | | 789 | 222 |
 //! | | act | 1.7e-5 | 7.4e-2 (gripper 100%) | | | 791 | 224 |
 //! | | total | | | | | 1848 | 560, 3.30× |
+//! | `runs/demo` since session 27 (the recipe on 64-frame segments, same encoder; release build beside a test build), 213 cases, int8 calibrated on `data/big3200`, forms as session 24's | frame | 5.4e-7 | 4.4e-2 (score 1.0e-1) | 561 | 14061 | 267 | 113 |
+//! | | reason | 6.0e-7 | 2.9e-2 | 230 | 3893 | 789 | 222 |
+//! | | act | 1.1e-5 | 1.3e-1 (gripper 99%) | 282 | 3855 | 791 | 224 |
+//! | | total | | | | | 1848 | 560, 3.30× |
 //! | `tests/data/tiny-trained` (D = 32), 187 cases, calibrated on `tests/data/tiny-data` (1 episode) | frame | 3.6e-7 | 2.1e-2 | 69 | 221 | 141 | 38 |
 //! | | reason | 2.6e-7 | 1.5e-2 | 92 | 460 | 55 | 25 |
 //! | | act | 1.9e-6 | 1.6e-2 (gripper 100%) | 125 | 481 | 58 | 32 |
@@ -117,7 +121,13 @@
 //! 100% for all. The FiLM demo model (2 episodes, 94 ticks): fp32 1.6e-6 rad, int8 0.125 rad
 //! (0.105 with its f32-compute layers' weights in f32), gripper 100%.
 //! No single graph dominates: swapping one int8 graph for its fp32 one gives 0.194 (frame),
-//! 0.194 (reason), 0.136 rad (act).
+//! 0.194 (reason), 0.136 rad (act). The 64-frame demo model of session 27: joints 0.056 rad, the
+//! gripper's one switch a tick early, its logit 0.275 off on the steady ticks when both are
+//! clamped to ±4 ([`check::GRIPPER_LOGIT_MARGIN`]; unclamped 0.515, at a window close where both
+//! are ≈ 12.7). Tried there and not adopted: the u8 maps after each ReLU clipped where their
+//! calibrated squared error (rounding plus clipping) is least instead of at the maximum (2–10 %
+//! lower clips): joints 0.029 rad, steady logit 0.151, the switch on time, but on session 24's
+//! model joints 0.026 → 0.021 rad and steady logit 0.075 → 0.260, so mixed (trainer README).
 //!
 //! criterion
 //! (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, random-weight demo-sized

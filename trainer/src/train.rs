@@ -247,8 +247,11 @@ impl TrainConfig {
     /// to), then the encoder frozen (its embeddings read from a table, so a policy step costs a
     /// seventh of an end-to-end one), the first window's ticks weighted 10 in the action loss,
     /// the score guard on, the hybrid goal reaching the predicted dynamics after a fifth of the
-    /// steps, and the policy's peak learning rate 0.002 (`runs/compare-polr2`; 0.001 before
-    /// 2026-12-22). `recipe(RECIPE_STEPS, 0)` is `runs/demo`'s configuration.
+    /// steps, the policy's peak learning rate 0.002 (`runs/compare-polr2`; 0.001 before
+    /// 2026-12-22), and segments as long as the dynamics ring, `window · max_windows` = 64
+    /// frames (`runs/compare-seg64`; 32 before 2026-12-23), so a segment from an episode's start
+    /// trains every tick before the ring wraps with the whole history inference reasons over
+    /// there. `recipe(RECIPE_STEPS, 0)` is `runs/demo`'s configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
         c.loss_weights.target_aux = 1.0;
@@ -263,6 +266,7 @@ impl TrainConfig {
         c.encoder_pretrain_lr = Some(4e-3);
         c.first_window_action_weight = 10.0;
         c.lr = 2e-3;
+        c.segment_frames = usize::from(c.spec.window) * usize::from(c.spec.max_windows);
         c
     }
 
@@ -1320,6 +1324,27 @@ mod tests {
         let demo: TrainConfig = serde_json::from_str(&text).unwrap();
         assert_eq!(demo, TrainConfig::recipe(RECIPE_STEPS, 0));
         assert_eq!(demo.spec, ModelSpec::demo());
+    }
+
+    #[test]
+    fn recipe_segments_from_an_episode_start_reach_until_the_dynamics_ring_wraps() {
+        let c = TrainConfig::recipe(100, 0);
+        c.validate().unwrap();
+        let ring = usize::from(c.spec.window) * usize::from(c.spec.max_windows);
+        let eps = synthetic_episodes(&c.spec, 1, ring + 5, 2);
+        let qs = vec![vec![0.0; usize::from(c.spec.embed_dim)]];
+        let b = sample_batch(
+            &eps,
+            &qs,
+            &c.spec,
+            1,
+            c.segment_frames,
+            1.0,
+            &mut Rng::new(0),
+        );
+        let ticks: Vec<usize> = b.origin.iter().map(|&(_, i)| i).collect();
+        assert_eq!(ticks, (0..ring).collect::<Vec<_>>());
+        assert!(b.valid.iter().all(|&v| v));
     }
 
     #[test]

@@ -84,7 +84,7 @@ pub struct FitArgs {
     /// Frame weighting inside windows (ablation).
     #[arg(long, value_enum)]
     weighting: Option<WeightingArg>,
-    /// Frames per window C.
+    /// Frames per window C (K becomes 64/C, the segment C·K frames).
     #[arg(long)]
     window: Option<u16>,
     /// What the image encoder's linear layer reads: the flattened conv output or keypoints.
@@ -232,9 +232,10 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(c) = a.window {
         cfg.spec.window = c;
-        // Keep the reasoner's horizon at 64 frames and the segment at 32 frames (or one window).
+        // Keep the reasoner's horizon at 64 frames and the segment as long as it, as in the
+        // recipe (32 frames, or one window, until 2026-12-23).
         cfg.spec.max_windows = (64 / c.max(1)).clamp(1, 64);
-        cfg.segment_frames = usize::from(c) * (32 / usize::from(c.max(1))).max(1);
+        cfg.segment_frames = usize::from(c) * usize::from(cfg.spec.max_windows);
     }
     if let Some(h) = a.encoder_head {
         cfg.spec.encoder_head = match h {
