@@ -194,9 +194,10 @@ pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
 /// The value matters to the arm only as the margin to a switch, and beyond 4 it is a sure
 /// decision: there, end to end, the int8 bundles' logit errors are at random (every int8 bundle
 /// measured in session 27, at a window's close where the goal changes and the logit sits at
-/// 12–14: 0.39 / 0.54 for `runs/demo` under two calibrations 4 % apart, 0.52 / 0.74 for the
-/// 64-frame model, every other tick ≤ 0.3). Clamped, a margin worn down from beyond 4 still
-/// counts (golden 13, bundle 1: an error of 3), a logit error at 13 does not.
+/// 12–14: 0.39 / 0.54 for session 24's demo model under two calibrations whose u8 clips are
+/// 4–10 % apart, 0.52 / 0.74 for the 64-frame model, every other tick ≤ 0.3). Clamped, a
+/// margin worn down from beyond 4 still counts (golden 13, bundle 1: an error of 3), a logit
+/// error at 13 does not.
 pub const GRIPPER_LOGIT_MARGIN: f32 = 4.0;
 
 /// A bundle's actions on whole golden episodes, tick by tick, against the golden's (the bundle's

@@ -654,6 +654,16 @@ mod tests {
     }
 
     #[test]
+    fn window_keeps_the_reasoner_at_64_frames_and_the_segment_at_its_ring() {
+        for (c, k) in [(2u16, 32u16), (4, 16), (8, 8), (16, 4)] {
+            let cfg = config(&["--window", &c.to_string()]);
+            assert_eq!((cfg.spec.window, cfg.spec.max_windows), (c, k));
+            assert_eq!(cfg.segment_frames, 64, "C = {c}");
+            cfg.validate().unwrap();
+        }
+    }
+
+    #[test]
     fn encoder_frozen_sets_the_gradient_scale_to_zero_and_refuses_another() {
         // The recipe is frozen; an older end-to-end configuration is frozen by the flag.
         assert!(TrainConfig::recipe(RECIPE_STEPS, 0).encoder_frozen);
