@@ -9,7 +9,9 @@ use anyhow::{Context, bail};
 use dynamind_exporter::check;
 use dynamind_exporter::golden::{Case, Value};
 use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{FUSION_EPS, GraphEntry, GraphRole, Manifest, Variant};
+use dynamind_firmware_config::model::{
+    FUSION_EPS, GraphEntry, GraphRole, Manifest, Variant, gripper_fed_back,
+};
 use safetensors::SafeTensors;
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
@@ -151,7 +153,7 @@ fn main() -> anyhow::Result<()> {
                 check::run(&plans[&GraphRole::Act], &spec, GraphRole::Act, &ac_case)?.remove(0);
             got.extend_from_slice(&action);
             let mut fed = action.clone();
-            fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
+            fed[a - 1] = gripper_fed_back(action[a - 1]);
             *acts.back_mut().context("ring")? = fed;
         }
         e2e.add_episode(&want, &got, a);

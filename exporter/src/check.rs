@@ -2,7 +2,7 @@
 
 use crate::ExportError;
 use crate::golden::{Case, Value};
-use dynamind_firmware_config::model::{GraphRole, ModelSpec};
+use dynamind_firmware_config::model::{GraphRole, ModelSpec, gripper_closes};
 use std::sync::Arc;
 use std::time::Instant;
 use tract_onnx::prelude::*;
@@ -82,12 +82,6 @@ fn abs_error(got: f32, want: f32) -> f32 {
     }
 }
 
-/// The gripper decision an action's logit stands for: `> 0` closes (the runtime's safety filter
-/// closes fully there and opens fully otherwise).
-fn closes(logit: f32) -> bool {
-    logit > 0.0
-}
-
 /// Error statistics of one output over all cases.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OutputError {
@@ -136,7 +130,7 @@ pub fn parity(
                 got[0].last().copied().unwrap_or(0.0),
                 case.outputs[0].last().copied().unwrap_or(0.0),
             );
-            agree += usize::from(closes(g) == closes(w));
+            agree += usize::from(gripper_closes(g) == gripper_closes(w));
         }
     }
     Ok(Parity {
@@ -243,7 +237,7 @@ fn gripper_switches(logits: impl Iterator<Item = f32>) -> Vec<usize> {
     let mut closed = false;
     let mut at = Vec::new();
     for (t, l) in logits.enumerate() {
-        if closes(l) != closed {
+        if gripper_closes(l) != closed {
             closed = !closed;
             at.push(t);
         }
@@ -283,7 +277,7 @@ impl EndToEnd {
                         let clamped = abs_error(b.clamp(-m, m), g.clamp(-m, m));
                         worse(&mut self.steady_logit_max_abs, clamped, t);
                     }
-                    self.agreeing_ticks += usize::from(closes(b) == closes(g));
+                    self.agreeing_ticks += usize::from(gripper_closes(b) == gripper_closes(g));
                 }
             }
         }

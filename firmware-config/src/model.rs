@@ -240,6 +240,19 @@ pub fn joint_command(action: &[f32], last: &[f32], horizon: u8, out: &mut [f32])
     }
 }
 
+/// The gripper decision of an action's last value, the logit (step 5 of the module docs): `> 0`
+/// closes, anything else opens (0 and NaN too). The one place it is written: the runtime's
+/// safety filter and engine, the trainer's inference and the exporter's checks all call it.
+pub fn gripper_closes(logit: f32) -> bool {
+    logit > 0.0
+}
+
+/// The gripper as it is fed back into the action ring (step 5): the decision, 1.0 closed or 0.0
+/// open, not the logit.
+pub fn gripper_fed_back(logit: f32) -> f32 {
+    if gripper_closes(logit) { 1.0 } else { 0.0 }
+}
+
 /// Conv kernel size of the image encoder.
 pub const CONV_KERNEL: usize = 4;
 /// Conv padding of the image encoder.
@@ -732,6 +745,16 @@ pub(crate) mod tests {
         let mut s = spec();
         s.action_horizon = 0;
         assert_eq!(s.validate().unwrap_err().field, "action_horizon");
+    }
+
+    #[test]
+    fn only_a_positive_logit_closes_the_gripper() {
+        assert!(gripper_closes(1e-6) && gripper_closes(12.7));
+        assert!(!gripper_closes(0.0) && !gripper_closes(-0.0) && !gripper_closes(-3.0));
+        assert!(!gripper_closes(f32::NAN), "NaN opens");
+        assert_eq!(gripper_fed_back(0.3), 1.0);
+        assert_eq!(gripper_fed_back(0.0), 0.0);
+        assert_eq!(gripper_fed_back(-5.0), 0.0);
     }
 
     #[cfg(feature = "std")]

@@ -6,6 +6,7 @@
 //! `max_step_rad` away from the last safe target (like LeRobot's `max_relative_target`); the
 //! gripper logit becomes fully closed or fully open, clamped to the configured opening range.
 
+use dynamind_firmware_config::model::gripper_closes;
 use dynamind_firmware_config::{DeviceConfig, MAX_JOINTS};
 
 /// Joint and gripper targets, as sent to the arm.
@@ -117,7 +118,7 @@ impl SafetyFilter {
             // start position beyond a tightened limit); limits win.
             cmd.joint_rad[i] = target.clamp(lim.min_rad, lim.max_rad);
         }
-        let close = action[n] > 0.0;
+        let close = gripper_closes(action[n]);
         let mm = if close {
             self.gripper_min_mm
         } else {

@@ -10,7 +10,7 @@ use crate::model::{DynaMind, newest_slot_proprio, pick_per_row};
 use crate::rng::Rng;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::{
-    FUSION_EPS, ModelSpec, Proprio, Variant, Weighting, joint_command,
+    FUSION_EPS, ModelSpec, Proprio, Variant, Weighting, gripper_fed_back, joint_command,
 };
 use std::collections::VecDeque;
 
@@ -291,7 +291,7 @@ impl<'m> Stepper<'m> {
             let raw = &act[i * a..(i + 1) * a];
             let mut taken = vec![0.0; a];
             joint_command(raw, &row.last, s.action_horizon, &mut taken[..a - 1]);
-            taken[a - 1] = if raw[a - 1] > 0.0 { 1.0 } else { 0.0 };
+            taken[a - 1] = gripper_fed_back(raw[a - 1]);
             row.last.copy_from_slice(&taken[..a - 1]);
             *row.actions.back_mut().expect("pushed above") = taken.clone();
             row.t += 1;
@@ -315,7 +315,7 @@ impl<'m> Stepper<'m> {
 pub fn to_command(action: &[f32]) -> Vec<f32> {
     let mut c = action.to_vec();
     if let Some(g) = c.last_mut() {
-        *g = if *g > 0.0 { 1.0 } else { 0.0 };
+        *g = gripper_fed_back(*g);
     }
     c
 }

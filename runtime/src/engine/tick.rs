@@ -6,7 +6,9 @@
 //! Everything is sized at construction; [`TickState::step`] allocates nothing.
 
 use super::Ring;
-use dynamind_firmware_config::model::{FUSION_EPS, ModelSpec, Variant, Weighting, joint_command};
+use dynamind_firmware_config::model::{
+    FUSION_EPS, ModelSpec, Variant, Weighting, gripper_fed_back, joint_command,
+};
 use dynamind_firmware_config::{MAX_JOINTS, instruction};
 use std::time::Instant;
 
@@ -257,7 +259,7 @@ impl TickState {
         self.command[g] = self.action[g];
         if let Some(slot) = self.actions.newest_mut() {
             slot.copy_from_slice(&self.command);
-            slot[g] = if self.action[g] > 0.0 { 1.0 } else { 0.0 };
+            slot[g] = gripper_fed_back(self.action[g]);
         }
         self.tick += 1;
         Ok(&self.command)
