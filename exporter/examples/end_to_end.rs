@@ -4,13 +4,16 @@
 //! [frame=B2] [reason=B2] [act=B2]` (an override takes that role's graph from bundle B2, e.g. an
 //! fp32 graph inside an int8 bundle, to see which graph the error comes from).
 //! Per-graph gates see golden inputs; this shows how int8 error compounds through the rings.
+//! `… --example end_to_end -- --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT` does the same on
+//! recorded demonstrations with another bundle's actions (fp32) in place of the golden.
 
 use anyhow::{Context, bail};
 use dynamind_exporter::check;
 use dynamind_exporter::golden::{Case, Value};
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::{
-    FUSION_EPS, GraphEntry, GraphRole, Manifest, Variant, gripper_fed_back,
+    FUSION_EPS, GraphEntry, GraphRole, Manifest, ModelSpec, Variant, gripper_closes,
+    gripper_fed_back,
 };
 use safetensors::SafeTensors;
 use std::collections::{HashMap, VecDeque};
@@ -18,19 +21,16 @@ use std::path::Path;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("--against") {
+        return against(&args[1..]);
+    }
     if args.len() < 2 {
         bail!("usage: end_to_end RUN_DIR BUNDLE_DIR [frame=DIR] [reason=DIR] [act=DIR]");
     }
     let (run, bundle) = (Path::new(&args[0]), Path::new(&args[1]));
     let m = Manifest::read(bundle)?;
     let spec = m.spec.clone();
-    let load = |dir: &Path, g: &GraphEntry| -> anyhow::Result<check::Plan> {
-        Ok(check::load(g.role, &std::fs::read(dir.join(&g.file))?)?)
-    };
-    let mut plans = HashMap::new();
-    for g in &m.graphs {
-        plans.insert(g.role, load(bundle, g)?);
-    }
+    let mut plans = plans_of(bundle, &m)?;
     for o in &args[2..] {
         let (role, dir) = o.split_once('=').context("override: ROLE=BUNDLE_DIR")?;
         let role = match role {
@@ -53,14 +53,7 @@ fn main() -> anyhow::Result<()> {
     let (_, meta) = SafeTensors::read_metadata(&bytes)?;
     let meta = meta.metadata().clone().context("golden has no metadata")?;
     let episodes: usize = meta.get("episodes").context("episodes")?.parse()?;
-    let (d, k, l, c) = (
-        usize::from(spec.embed_dim),
-        usize::from(spec.max_windows),
-        usize::from(spec.context),
-        usize::from(spec.window),
-    );
-    let a = spec.action_dim();
-    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let (d, a) = (usize::from(spec.embed_dim), spec.action_dim());
     let mut e2e = check::EndToEnd::default();
     for e in 0..episodes {
         let text = meta
@@ -71,96 +64,190 @@ fn main() -> anyhow::Result<()> {
         let images = st.tensor(&format!("ep{e}.frame.image"))?;
         let want =
             dynamind_exporter::weights::f32_values(st.tensor(&format!("ep{e}.act.action"))?.data());
-        let t_n = images.shape()[0];
-        let mut got = Vec::with_capacity(t_n * a);
-        let (mut frames, mut acts, mut dyns) = (
-            VecDeque::new(),
-            VecDeque::<Vec<f32>>::new(),
-            VecDeque::new(),
-        );
-        let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
-        let mut goal = match spec.variant {
-            Variant::LanguageGoal => q.clone(),
-            _ => vec![0f32; d],
-        };
-        for t in 0..t_n {
-            let img = images.data()[t * px..(t + 1) * px].to_vec();
-            let mut inputs = vec![Value::U8(img)];
-            if spec.encoder_film {
-                // A FiLM encoder's frame graph reads the instruction too.
-                inputs.push(Value::F32(q.clone()));
-            }
-            let fc = Case {
-                inputs,
-                outputs: vec![],
-            };
-            let out = check::run(&plans[&GraphRole::Frame], &spec, GraphRole::Frame, &fc)?;
-            let (emb, w) = (out[0].clone(), out[1][0]);
-            if frames.len() == l {
-                frames.pop_front();
-                acts.pop_front();
-            }
-            frames.push_back(emb.clone());
-            acts.push_back(vec![0.0; a]);
-            for i in 0..d {
-                s_e[i] += w * emb[i];
-            }
-            s_w += w;
-            n += 1;
-            let mut closed = false;
-            if n == c {
-                if dyns.len() == k {
-                    dyns.pop_front();
-                }
-                dyns.push_back(
-                    s_e.iter()
-                        .map(|v| v / s_w.max(FUSION_EPS))
-                        .collect::<Vec<f32>>(),
-                );
-                s_e.iter_mut().for_each(|v| *v = 0.0);
-                (s_w, n, closed) = (0.0, 0, true);
-            }
-            if spec.variant == Variant::Dynamind && (t == 0 || closed) {
-                let mut dy = vec![0f32; k * d];
-                let mut mk = vec![0f32; k];
-                for (i, h) in dyns.iter().enumerate() {
-                    dy[i * d..(i + 1) * d].copy_from_slice(h);
-                    mk[i] = 1.0;
-                }
-                let rc = Case {
-                    inputs: vec![Value::F32(q.clone()), Value::F32(dy), Value::F32(mk)],
-                    outputs: vec![],
-                };
-                goal = check::run(&plans[&GraphRole::Reason], &spec, GraphRole::Reason, &rc)?
-                    .remove(0);
-            }
-            let (mut fr, mut ac, mut mk) = (vec![0f32; l * d], vec![0f32; l * a], vec![0f32; l]);
-            for (i, (f, av)) in frames.iter().zip(&acts).enumerate() {
-                fr[i * d..(i + 1) * d].copy_from_slice(f);
-                ac[i * a..(i + 1) * a].copy_from_slice(av);
-                mk[i] = 1.0;
-            }
-            let ac_case = Case {
-                inputs: vec![
-                    Value::F32(goal.clone()),
-                    Value::F32(fr),
-                    Value::F32(ac),
-                    Value::F32(mk),
-                ],
-                outputs: vec![],
-            };
-            let action =
-                check::run(&plans[&GraphRole::Act], &spec, GraphRole::Act, &ac_case)?.remove(0);
-            got.extend_from_slice(&action);
-            let mut fed = action.clone();
-            fed[a - 1] = gripper_fed_back(action[a - 1]);
-            *acts.back_mut().context("ring")? = fed;
-        }
+        let got = run_episode(&plans, &spec, &q, images.data())?;
         e2e.add_episode(&want, &got, a);
     }
     let failures = e2e.int8_failures(&dynamind_exporter::ExportOptions::default());
     println!("{:?} bundle: {e2e}", m.precision);
     for f in &failures {
+        println!("outside the runtime's int8 bounds: {f}");
+    }
+    Ok(())
+}
+
+/// One episode through `plans` as the runtime runs it: `images` (`[T, 3, H, W]` u8) with the
+/// instruction embedding `q`, each tick's embedding, dynamics, goal and action fed back through
+/// the rings; returns the actions, tick-major.
+fn run_episode(
+    plans: &HashMap<GraphRole, check::Plan>,
+    spec: &ModelSpec,
+    q: &[f32],
+    images: &[u8],
+) -> anyhow::Result<Vec<f32>> {
+    let (d, k, l, c) = (
+        usize::from(spec.embed_dim),
+        usize::from(spec.max_windows),
+        usize::from(spec.context),
+        usize::from(spec.window),
+    );
+    let a = spec.action_dim();
+    let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
+    let t_n = images.len() / px;
+    let mut got = Vec::with_capacity(t_n * a);
+    let (mut frames, mut acts, mut dyns) = (
+        VecDeque::new(),
+        VecDeque::<Vec<f32>>::new(),
+        VecDeque::new(),
+    );
+    let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
+    let mut goal = match spec.variant {
+        Variant::LanguageGoal => q.to_vec(),
+        _ => vec![0f32; d],
+    };
+    for t in 0..t_n {
+        let img = images[t * px..(t + 1) * px].to_vec();
+        let mut inputs = vec![Value::U8(img)];
+        if spec.encoder_film {
+            // A FiLM encoder's frame graph reads the instruction too.
+            inputs.push(Value::F32(q.to_vec()));
+        }
+        let fc = Case {
+            inputs,
+            outputs: vec![],
+        };
+        let out = check::run(&plans[&GraphRole::Frame], spec, GraphRole::Frame, &fc)?;
+        let (emb, w) = (out[0].clone(), out[1][0]);
+        if frames.len() == l {
+            frames.pop_front();
+            acts.pop_front();
+        }
+        frames.push_back(emb.clone());
+        acts.push_back(vec![0.0; a]);
+        for i in 0..d {
+            s_e[i] += w * emb[i];
+        }
+        s_w += w;
+        n += 1;
+        let mut closed = false;
+        if n == c {
+            if dyns.len() == k {
+                dyns.pop_front();
+            }
+            dyns.push_back(
+                s_e.iter()
+                    .map(|v| v / s_w.max(FUSION_EPS))
+                    .collect::<Vec<f32>>(),
+            );
+            s_e.iter_mut().for_each(|v| *v = 0.0);
+            (s_w, n, closed) = (0.0, 0, true);
+        }
+        if spec.variant == Variant::Dynamind && (t == 0 || closed) {
+            let mut dy = vec![0f32; k * d];
+            let mut mk = vec![0f32; k];
+            for (i, h) in dyns.iter().enumerate() {
+                dy[i * d..(i + 1) * d].copy_from_slice(h);
+                mk[i] = 1.0;
+            }
+            let rc = Case {
+                inputs: vec![Value::F32(q.to_vec()), Value::F32(dy), Value::F32(mk)],
+                outputs: vec![],
+            };
+            goal = check::run(&plans[&GraphRole::Reason], spec, GraphRole::Reason, &rc)?.remove(0);
+        }
+        let (mut fr, mut ac, mut mk) = (vec![0f32; l * d], vec![0f32; l * a], vec![0f32; l]);
+        for (i, (f, av)) in frames.iter().zip(&acts).enumerate() {
+            fr[i * d..(i + 1) * d].copy_from_slice(f);
+            ac[i * a..(i + 1) * a].copy_from_slice(av);
+            mk[i] = 1.0;
+        }
+        let ac_case = Case {
+            inputs: vec![
+                Value::F32(goal.clone()),
+                Value::F32(fr),
+                Value::F32(ac),
+                Value::F32(mk),
+            ],
+            outputs: vec![],
+        };
+        let action = check::run(&plans[&GraphRole::Act], spec, GraphRole::Act, &ac_case)?.remove(0);
+        got.extend_from_slice(&action);
+        let mut fed = action.clone();
+        fed[a - 1] = gripper_fed_back(action[a - 1]);
+        *acts.back_mut().context("ring")? = fed;
+    }
+    Ok(got)
+}
+
+fn load(dir: &Path, g: &GraphEntry) -> anyhow::Result<check::Plan> {
+    Ok(check::load(g.role, &std::fs::read(dir.join(&g.file))?)?)
+}
+
+fn plans_of(dir: &Path, m: &Manifest) -> anyhow::Result<HashMap<GraphRole, check::Plan>> {
+    m.graphs
+        .iter()
+        .map(|g| Ok((g.role, load(dir, g)?)))
+        .collect()
+}
+
+/// `--against REF BUNDLE DATA FIRST COUNT`: the data set's episodes `FIRST..FIRST + COUNT`
+/// (frames and instruction of each recorded demonstration) through both bundles, REF's actions
+/// standing in for the golden (an fp32 bundle, within 1e-4 of the trainer's golden per tick):
+/// the end-to-end measure on more episodes and switches than the golden holds.
+fn against(args: &[String]) -> anyhow::Result<()> {
+    let [r, b, data, first, count] = args else {
+        bail!("usage: end_to_end --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT");
+    };
+    let (rm, m) = (Manifest::read(Path::new(r))?, Manifest::read(Path::new(b))?);
+    anyhow::ensure!(rm.spec == m.spec, "{r} and {b} hold different specs");
+    let (ref_plans, plans) = (plans_of(Path::new(r), &rm)?, plans_of(Path::new(b), &m)?);
+    let spec = m.spec.clone();
+    let (d, a) = (usize::from(spec.embed_dim), spec.action_dim());
+    let (first, count): (usize, usize) = (first.parse()?, count.parse()?);
+    let dir = Path::new(data);
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("index.json"))?)?;
+    let files: Vec<&str> = index["episodes"]
+        .as_array()
+        .context("index.json: no `episodes` list")?
+        .iter()
+        .filter_map(|e| e["file"].as_str())
+        .collect();
+    let mut e2e = check::EndToEnd::default();
+    for f in files.iter().skip(first).take(count) {
+        let bytes = std::fs::read(dir.join(f))?;
+        let st = SafeTensors::deserialize(&bytes)?;
+        let (_, header) = SafeTensors::read_metadata(&bytes)?;
+        let text = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("instruction"))
+            .with_context(|| format!("{f}: no instruction"))?;
+        let mut q = vec![0f32; d];
+        instruction::encode(text, &mut q);
+        let frames = st.tensor("frames")?;
+        let want = run_episode(&ref_plans, &spec, &q, frames.data())?;
+        let got = run_episode(&plans, &spec, &q, frames.data())?;
+        let before = e2e.clone();
+        e2e.add_episode(&want, &got, a);
+        if e2e.unmatched.len() > before.unmatched.len()
+            || e2e.moved_switches.len() > before.moved_switches.len()
+        {
+            // Where the two decide differently: tick, reference logit, bundle logit.
+            let differ: Vec<(usize, f32, f32)> = (0..want.len() / a)
+                .map(|t| (t, want[t * a + a - 1], got[t * a + a - 1]))
+                .filter(|&(_, w, g)| gripper_closes(w) != gripper_closes(g))
+                .collect();
+            println!(
+                "episode {} ({f}, {text:?}): decisions differ at (tick, ref, bundle) {differ:.2?}",
+                e2e.episodes - 1
+            );
+        }
+    }
+    println!(
+        "{:?} bundle against {r} on {data} episodes {first}..: {e2e}",
+        m.precision
+    );
+    for f in e2e.int8_failures(&dynamind_exporter::ExportOptions::default()) {
         println!("outside the runtime's int8 bounds: {f}");
     }
     Ok(())
