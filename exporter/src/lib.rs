@@ -124,10 +124,15 @@
 //! 0.194 (reason), 0.136 rad (act). The 64-frame demo model of session 27: joints 0.056 rad, the
 //! gripper's one switch a tick early, its logit 0.275 off on the steady ticks when both are
 //! clamped to ±4 ([`check::GRIPPER_LOGIT_MARGIN`]; unclamped 0.515, at a window close where both
-//! are ≈ 12.7). Tried there and not adopted: the u8 maps after each ReLU clipped where their
-//! calibrated squared error (rounding plus clipping) is least instead of at the maximum (2–10 %
-//! lower clips): joints 0.029 rad, steady logit 0.151, the switch on time, but on session 24's
-//! model joints 0.026 → 0.021 rad and steady logit 0.075 → 0.260, so mixed (trainer README).
+//! are ≈ 12.7). On 100 recorded demonstrations against the fp32 bundle (`end_to_end --against
+//! runtime/bundles/demo-fp32 runtime/bundles/demo-int8 data/big3200 3000 100`): joints 0.115 rad,
+//! steady logit 0.442, 109 switches, 6 a tick off, 4 episodes with one more or fewer, each a
+//! single tick where the fp32 logit is within 0.51 of 0 (session 24's bundle: 0.070, 0.679, 3).
+//! Tried and not adopted: the u8 maps after each ReLU clipped where their calibrated squared
+//! error (rounding plus clipping) is least instead of at the maximum (4–10 % lower clips): on the
+//! golden better for this model (joints 0.029 rad, steady logit 0.151), on the 100
+//! demonstrations worse for both models (0.118 / 0.541 / 5 and 0.098 / 0.854 / 5; trainer
+//! README).
 //!
 //! criterion
 //! (`cargo bench -p dynamind-exporter --bench graphs --profile dev`, random-weight demo-sized
