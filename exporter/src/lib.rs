@@ -127,7 +127,9 @@
 //! are ≈ 12.7). On 100 recorded demonstrations against the fp32 bundle (`end_to_end --against
 //! runtime/bundles/demo-fp32 runtime/bundles/demo-int8 data/big3200 3000 100`): joints 0.115 rad,
 //! steady logit 0.442, 109 switches, 6 a tick off, 4 episodes with one more or fewer, each a
-//! single tick where the fp32 logit is within 0.51 of 0 (session 24's bundle: 0.070, 0.679, 3).
+//! single tick where the fp32 logit is within 0.51 of 0 (session 24's bundle: 0.070, 0.679, 3);
+//! on 400 (`… 2800 400`) 0.145 / 0.970 / 11 and one grasp two ticks early (session 24's: 0.096 /
+//! 0.871 / 5).
 //! Tried and not adopted: the u8 maps after each ReLU clipped where their calibrated squared
 //! error (rounding plus clipping) is least instead of at the maximum (4–10 % lower clips): on the
 //! golden better for this model (joints 0.029 rad, steady logit 0.151), on the 100
