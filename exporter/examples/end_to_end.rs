@@ -10,13 +10,13 @@
 use anyhow::{Context, bail};
 use dynamind_exporter::check;
 use dynamind_exporter::golden::{Case, Value};
+use dynamind_exporter::rings::Rings;
 use dynamind_firmware_config::instruction;
 use dynamind_firmware_config::model::{
-    FUSION_EPS, GraphEntry, GraphRole, Manifest, ModelSpec, Variant, gripper_closes,
-    gripper_fed_back,
+    GraphEntry, GraphRole, Manifest, ModelSpec, Variant, gripper_closes,
 };
 use safetensors::SafeTensors;
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 use std::path::Path;
 
 fn main() -> anyhow::Result<()> {
@@ -64,7 +64,10 @@ fn main() -> anyhow::Result<()> {
         let images = st.tensor(&format!("ep{e}.frame.image"))?;
         let want =
             dynamind_exporter::weights::f32_values(st.tensor(&format!("ep{e}.act.action"))?.data());
-        let got = run_episode(&plans, &spec, &q, images.data())?;
+        let start = dynamind_exporter::weights::f32_values(
+            st.tensor(&format!("ep{e}.start_joints"))?.data(),
+        );
+        let got = run_episode(&plans, &spec, &q, &start, images.data())?;
         e2e.add_episode(&want, &got, a);
     }
     let failures = e2e.int8_failures(&dynamind_exporter::ExportOptions::default());
@@ -82,31 +85,19 @@ fn run_episode(
     plans: &HashMap<GraphRole, check::Plan>,
     spec: &ModelSpec,
     q: &[f32],
+    start_joints: &[f32],
     images: &[u8],
 ) -> anyhow::Result<Vec<f32>> {
-    let (d, k, l, c) = (
-        usize::from(spec.embed_dim),
-        usize::from(spec.max_windows),
-        usize::from(spec.context),
-        usize::from(spec.window),
-    );
-    let a = spec.action_dim();
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let t_n = images.len() / px;
-    let mut got = Vec::with_capacity(t_n * a);
-    let (mut frames, mut acts, mut dyns) = (
-        VecDeque::new(),
-        VecDeque::<Vec<f32>>::new(),
-        VecDeque::new(),
-    );
-    let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
+    let mut got = Vec::with_capacity(t_n * spec.action_dim());
+    let mut rings = Rings::new(spec, start_joints);
     let mut goal = match spec.variant {
         Variant::LanguageGoal => q.to_vec(),
-        _ => vec![0f32; d],
+        _ => vec![0f32; usize::from(spec.embed_dim)],
     };
-    for t in 0..t_n {
-        let img = images[t * px..(t + 1) * px].to_vec();
-        let mut inputs = vec![Value::U8(img)];
+    for img in images.chunks_exact(px) {
+        let mut inputs = vec![Value::U8(img.to_vec())];
         if spec.encoder_film {
             // A FiLM encoder's frame graph reads the instruction too.
             inputs.push(Value::F32(q.to_vec()));
@@ -116,50 +107,15 @@ fn run_episode(
             outputs: vec![],
         };
         let out = check::run(&plans[&GraphRole::Frame], spec, GraphRole::Frame, &fc)?;
-        let (emb, w) = (out[0].clone(), out[1][0]);
-        if frames.len() == l {
-            frames.pop_front();
-            acts.pop_front();
-        }
-        frames.push_back(emb.clone());
-        acts.push_back(vec![0.0; a]);
-        for i in 0..d {
-            s_e[i] += w * emb[i];
-        }
-        s_w += w;
-        n += 1;
-        let mut closed = false;
-        if n == c {
-            if dyns.len() == k {
-                dyns.pop_front();
-            }
-            dyns.push_back(
-                s_e.iter()
-                    .map(|v| v / s_w.max(FUSION_EPS))
-                    .collect::<Vec<f32>>(),
-            );
-            s_e.iter_mut().for_each(|v| *v = 0.0);
-            (s_w, n, closed) = (0.0, 0, true);
-        }
-        if spec.variant == Variant::Dynamind && (t == 0 || closed) {
-            let mut dy = vec![0f32; k * d];
-            let mut mk = vec![0f32; k];
-            for (i, h) in dyns.iter().enumerate() {
-                dy[i * d..(i + 1) * d].copy_from_slice(h);
-                mk[i] = 1.0;
-            }
+        if rings.push_frame(&out[0], out[1][0]) {
+            let (dy, mk) = rings.reason_inputs();
             let rc = Case {
                 inputs: vec![Value::F32(q.to_vec()), Value::F32(dy), Value::F32(mk)],
                 outputs: vec![],
             };
             goal = check::run(&plans[&GraphRole::Reason], spec, GraphRole::Reason, &rc)?.remove(0);
         }
-        let (mut fr, mut ac, mut mk) = (vec![0f32; l * d], vec![0f32; l * a], vec![0f32; l]);
-        for (i, (f, av)) in frames.iter().zip(&acts).enumerate() {
-            fr[i * d..(i + 1) * d].copy_from_slice(f);
-            ac[i * a..(i + 1) * a].copy_from_slice(av);
-            mk[i] = 1.0;
-        }
+        let (fr, ac, mk) = rings.act_inputs();
         let ac_case = Case {
             inputs: vec![
                 Value::F32(goal.clone()),
@@ -171,9 +127,7 @@ fn run_episode(
         };
         let action = check::run(&plans[&GraphRole::Act], spec, GraphRole::Act, &ac_case)?.remove(0);
         got.extend_from_slice(&action);
-        let mut fed = action.clone();
-        fed[a - 1] = gripper_fed_back(action[a - 1]);
-        *acts.back_mut().context("ring")? = fed;
+        rings.feed_back(&action);
     }
     Ok(got)
 }
@@ -225,8 +179,11 @@ fn against(args: &[String]) -> anyhow::Result<()> {
         let mut q = vec![0f32; d];
         instruction::encode(text, &mut q);
         let frames = st.tensor("frames")?;
-        let want = run_episode(&ref_plans, &spec, &q, frames.data())?;
-        let got = run_episode(&plans, &spec, &q, frames.data())?;
+        // The measured joint positions at the first tick, where the commands start.
+        let joints = dynamind_exporter::weights::f32_values(st.tensor("joint_positions")?.data());
+        let start = &joints[..a - 1];
+        let want = run_episode(&ref_plans, &spec, &q, start, frames.data())?;
+        let got = run_episode(&plans, &spec, &q, start, frames.data())?;
         let before = e2e.clone();
         e2e.add_episode(&want, &got, a);
         if e2e.unmatched.len() > before.unmatched.len()

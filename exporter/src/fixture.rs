@@ -5,13 +5,14 @@
 use crate::ExportError;
 use crate::golden::key;
 use crate::reference::Reference;
+use crate::rings::Rings;
 use crate::weights::{
     Arr, GOLDEN_FILE, MODEL_FILE, SPEC_FILE, Weights, expected_tensors, has_reasoner,
 };
 use dynamind_firmware_config::instruction;
-use dynamind_firmware_config::model::{FUSION_EPS, GraphRole, ModelSpec, Variant, joint_command};
+use dynamind_firmware_config::model::{GraphRole, ModelSpec, Variant};
 use safetensors::{Dtype, tensor::TensorView};
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 /// Episodes in a fixture golden.
@@ -160,11 +161,7 @@ type Named = (String, Dtype, Vec<usize>, Vec<u8>);
 fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>, ExportError> {
     let r = Reference::new(spec, w);
     let d = usize::from(spec.embed_dim);
-    let (k, l, c) = (
-        usize::from(spec.max_windows),
-        usize::from(spec.context),
-        usize::from(spec.window),
-    );
+    let (k, l) = (usize::from(spec.max_windows), usize::from(spec.context));
     let a = spec.action_dim();
     let (h, wd) = (
         usize::from(spec.image_height),
@@ -176,14 +173,10 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
     for e in 0..FIXTURE_EPISODES {
         let mut q = vec![0f32; d];
         instruction::encode(&fixture_instruction(e), &mut q);
-        let mut frames: VecDeque<Vec<f32>> = VecDeque::new();
-        let mut acts: VecDeque<Vec<f32>> = VecDeque::new();
-        let mut dyns: VecDeque<Vec<f32>> = VecDeque::new();
-        let (mut s_e, mut s_w, mut n) = (vec![0f32; d], 0f32, 0usize);
         let mut goal = vec![0f32; d];
         // Where the arm "stands" at tick 0: the commands of step 5 start here.
         let start: Vec<f32> = (0..a - 1).map(|j| 0.1 * (j as f32 + 1.0)).collect();
-        let mut last = start.clone();
+        let mut rings = Rings::new(spec, &start);
         let mut col: BTreeMap<&str, (Vec<f32>, usize)> = BTreeMap::new();
         let mut images = Vec::with_capacity(t_n * 3 * h * wd);
         let mut push = |name: &'static str, v: &[f32]| {
@@ -191,7 +184,7 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
             ent.0.extend_from_slice(v);
             ent.1 += 1;
         };
-        for t in 0..t_n {
+        for _ in 0..t_n {
             // Smooth-ish random images: a random base colour plus noise, like a camera frame.
             let base: Vec<f32> = (0..3).map(|_| 128.0 + 100.0 * rng.uniform()).collect();
             let img: Vec<u8> = (0..3 * h * wd)
@@ -204,37 +197,10 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
             }
             push("frame.embedding", &emb);
             push("frame.score", &[score]);
-            if frames.len() == l {
-                frames.pop_front();
-                acts.pop_front();
-            }
-            frames.push_back(emb.clone());
-            acts.push_back(vec![0.0; a]);
-            for i in 0..d {
-                s_e[i] += score * emb[i];
-            }
-            s_w += score;
-            n += 1;
-            let mut closed = false;
-            if n == c {
-                let hv: Vec<f32> = s_e.iter().map(|v| v / s_w.max(FUSION_EPS)).collect();
-                if dyns.len() == k {
-                    dyns.pop_front();
-                }
-                dyns.push_back(hv);
-                s_e.iter_mut().for_each(|v| *v = 0.0);
-                s_w = 0.0;
-                n = 0;
-                closed = true;
-            }
+            let reason = rings.push_frame(&emb, score);
             match spec.variant {
-                Variant::Dynamind if t == 0 || closed => {
-                    let mut dy = vec![0f32; k * d];
-                    let mut m = vec![0f32; k];
-                    for (i, hv) in dyns.iter().enumerate() {
-                        dy[i * d..(i + 1) * d].copy_from_slice(hv);
-                        m[i] = 1.0;
-                    }
+                Variant::Dynamind if reason => {
+                    let (dy, m) = rings.reason_inputs();
                     goal = r.reason(&q, &dy, &m);
                     push("reason.instruction", &q);
                     push("reason.dynamics", &dy);
@@ -244,25 +210,14 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
                 Variant::Dynamind | Variant::Bc => {}
                 Variant::LanguageGoal => goal = q.clone(),
             }
-            let mut fr = vec![0f32; l * d];
-            let mut ac = vec![0f32; l * a];
-            let mut m = vec![0f32; l];
-            for (i, (f, av)) in frames.iter().zip(&acts).enumerate() {
-                fr[i * d..(i + 1) * d].copy_from_slice(f);
-                ac[i * a..(i + 1) * a].copy_from_slice(av);
-                m[i] = 1.0;
-            }
+            let (fr, ac, m) = rings.act_inputs();
             let action = r.act(&goal, &fr, &ac, &m);
             push("act.goal", &goal);
             push("act.frames", &fr);
             push("act.actions", &ac);
             push("act.mask", &m);
             push("act.action", &action);
-            let mut fed = vec![0f32; a];
-            joint_command(&action, &last, spec.action_horizon, &mut fed[..a - 1]);
-            last.copy_from_slice(&fed[..a - 1]);
-            fed[a - 1] = if action[a - 1] > 0.0 { 1.0 } else { 0.0 };
-            *acts.back_mut().expect("just pushed") = fed;
+            rings.feed_back(&action);
         }
         out.push((
             format!("ep{e}.start_joints"),

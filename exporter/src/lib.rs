@@ -158,6 +158,7 @@ pub mod graphs;
 pub mod onnx;
 pub mod quant;
 pub mod reference;
+pub mod rings;
 pub mod weights;
 
 pub use error::ExportError;
