@@ -2,11 +2,12 @@
 //! ([`Forms::INT8`]), gates off, to measure what each contributes end to end (with the
 //! `end_to_end` example): `cargo run -p dynamind-exporter --example export_forms -- RUN OUT DATA
 //! [layer=form ...]`, layer one of conv, encoder_fc, keypoint_fc, scorer, attention, feed_forward,
-//! projections, actor_proj, action_io, film; form one of float, dynamic, weight_only (conv:
-//! float, qlinear). DATA is the calibration data set.
+//! projections, actor_proj, action_io, film, conv_weights, keypoint_conv; form one of float,
+//! dynamic, weight_only (conv: float, qlinear, integer; conv_weights and keypoint_conv: u8,
+//! residual, residual_weight_only, float). DATA is the calibration data set.
 
 use anyhow::{Context, bail};
-use dynamind_exporter::quant::{ConvForm, Forms, LinearForm};
+use dynamind_exporter::quant::{ConvForm, ConvWeights, Forms, LinearForm};
 use dynamind_exporter::{CalibrationSource, ExportOptions, export};
 use dynamind_firmware_config::model::Precision;
 use std::path::PathBuf;
@@ -26,6 +27,20 @@ fn main() -> anyhow::Result<()> {
                 "integer" => ConvForm::Integer,
                 _ => bail!("{o}: conv form is float, qlinear or integer"),
             };
+            continue;
+        }
+        if layer == "conv_weights" || layer == "keypoint_conv" {
+            let w = match form {
+                "u8" => ConvWeights::U8,
+                "residual" => ConvWeights::U8Residual,
+                "residual_weight_only" => ConvWeights::U8ResidualWeightOnly,
+                "float" => ConvWeights::Float,
+                _ => bail!("{o}: conv weights are u8, residual, residual_weight_only or float"),
+            };
+            match layer {
+                "conv_weights" => f.conv_weights = w,
+                _ => f.keypoint_conv = w,
+            }
             continue;
         }
         let form = match form {

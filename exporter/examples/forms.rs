@@ -3,7 +3,7 @@
 //! in the crate docs come from this.
 
 use anyhow::Context;
-use dynamind_exporter::quant::{ConvForm, Forms, LinearForm};
+use dynamind_exporter::quant::{ConvForm, ConvWeights, Forms, LinearForm};
 use dynamind_exporter::{CalibrationSource, ExportOptions, export};
 use dynamind_firmware_config::model::Precision;
 
@@ -21,6 +21,8 @@ fn main() -> anyhow::Result<()> {
             "conv ConvInteger + fc static MMI",
             Forms {
                 conv: ConvForm::Integer,
+                conv_weights: ConvWeights::U8,
+                keypoint_conv: ConvWeights::U8,
                 encoder_fc: d,
                 ..f
             },
@@ -83,6 +85,8 @@ fn main() -> anyhow::Result<()> {
             "all linears weight-only (f32 compute)",
             Forms {
                 conv: ConvForm::Float,
+                conv_weights: ConvWeights::Float,
+                keypoint_conv: ConvWeights::Float,
                 encoder_fc: LinearForm::WeightOnly,
                 keypoint_fc: LinearForm::WeightOnly,
                 scorer: LinearForm::WeightOnly,

@@ -5,7 +5,7 @@
 //! linear layer is one plain MatMul that tract maps to a single GEMM.
 
 use crate::onnx::{Attr, Builder};
-use crate::quant::{self, ConvForm, Forms, LinearForm};
+use crate::quant::{self, ConvForm, ConvWeights, Forms, LinearForm};
 use crate::weights::Weights;
 use dynamind_firmware_config::model::{
     CONV_KERNEL, CONV_PADDING, EncoderHead, GraphRole, ModelSpec, QuantParam, Weighting,
@@ -80,6 +80,14 @@ struct U8Map {
     channels: Vec<usize>,
 }
 
+/// One input channel group's share of a conv in the `ConvInteger` chain ([`G::conv_weights`]).
+enum ConvPart {
+    /// u8 weights around 128 with per-output-channel scales: a `ConvInteger` on the u8 map.
+    U8 { node: String, scales: Vec<f32> },
+    /// f32 weights: a `Conv` on the dequantised u8 map.
+    F32 { node: String },
+}
+
 /// A LayerNorm's γ and β, moved into the linears that read it.
 struct Affine {
     gamma: Vec<f32>,
@@ -130,54 +138,115 @@ impl<'a> G<'a> {
         (self.b.weight_u8(&wname, &[din, dout], wq), scales)
     }
 
-    /// Quantise conv layer `i`'s weight (`[co, c_in, k, k]`) to u8 per output channel, record it
-    /// for the manifest and add it to the graph, one tensor per group of input channels
-    /// (`groups`, see [`quant::activation_groups`]; the rows' scales span all of them):
-    /// `encoder.convs.{i}.weight_quantized`, or with several groups `….weight_quantized.{g}`
-    /// holding group `g`'s input channels. Returns the nodes, the scales and the f32 bias;
-    /// layer 0's bias absorbs the half-step shift of the u8 image (value v stands for
-    /// (v − 128)/127.5, the contract's v/127.5 − 1 shifted by half a step; exact away from the
-    /// zero padding).
-    fn conv_weight_u8(
+    /// Conv layer `i`'s weight (`[co, c_in, k, k]`) in `form`, recorded for the manifest and
+    /// added to the graph, one set of parts per group of input channels (`groups`, see
+    /// [`quant::activation_groups`]; the u8 rows' scales span all of them): u8 per output channel
+    /// as `encoder.convs.{i}.weight_quantized`, its u8 rounding residual (the two residual forms)
+    /// as `encoder.convs.{i}.weight_residual`, f32 ([`ConvWeights::Float`]) as
+    /// `encoder.convs.{i}.weight`; with several groups each name gets `.{g}` for group `g`'s
+    /// input channels. Returns the parts per group and the f32 bias; layer 0's bias absorbs the
+    /// half-step shift of the u8 image (value v stands for (v − 128)/127.5, the contract's
+    /// v/127.5 − 1 shifted by half a step; exact away from the zero padding).
+    fn conv_weights(
         &mut self,
         i: usize,
         co: usize,
         groups: &[Vec<usize>],
-    ) -> (Vec<String>, Vec<f32>, Vec<f32>) {
+        form: ConvWeights,
+    ) -> (Vec<Vec<ConvPart>>, Vec<f32>) {
         let wt = &self.w.get(&format!("encoder.convs.{i}.weight")).data;
         let bs = &self.w.get(&format!("encoder.convs.{i}.bias")).data;
         let kk = CONV_KERNEL * CONV_KERNEL;
         let c_in: usize = groups.iter().map(Vec::len).sum();
         let per = c_in * kk;
-        let (wq, scales) = quant::per_row_u8(wt, co, per);
         let bias: Vec<f32> = (0..co)
             .map(|o| match i {
                 0 => bs[o] + IMAGE_SHIFT * wt[o * per..(o + 1) * per].iter().sum::<f32>(),
                 _ => bs[o],
             })
             .collect();
-        let mut nodes = Vec::with_capacity(groups.len());
-        for (n, channels) in groups.iter().enumerate() {
-            let wname = match groups.len() {
-                1 => format!("encoder.convs.{i}.weight_quantized"),
-                _ => format!("encoder.convs.{i}.weight_quantized.{n}"),
-            };
-            self.q.push(QuantParam {
-                tensor: wname.clone(),
-                scale: scales.clone(),
-                zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
-                axis: Some(0),
-            });
-            let mut part = Vec::with_capacity(co * channels.len() * kk);
-            for o in 0..co {
+        let (wq, scales) = quant::per_row_u8(wt, co, per);
+        let residual = matches!(
+            form,
+            ConvWeights::U8Residual | ConvWeights::U8ResidualWeightOnly
+        )
+        .then(|| quant::per_row_u8_residual(wt, per, &wq, &scales));
+        // The rows of `all` (`[co, c_in·k·k]`) restricted to the input channels of one group.
+        fn rows<T: Copy>(all: &[T], per: usize, channels: &[usize]) -> Vec<T> {
+            let kk = CONV_KERNEL * CONV_KERNEL;
+            let mut part = Vec::with_capacity(all.len() / per * channels.len() * kk);
+            for row in all.chunks_exact(per) {
                 for &c in channels {
-                    part.extend_from_slice(&wq[o * per + c * kk..][..kk]);
+                    part.extend_from_slice(&row[c * kk..][..kk]);
                 }
             }
-            let dims = [co, channels.len(), CONV_KERNEL, CONV_KERNEL];
-            nodes.push(self.b.weight_u8(&wname, &dims, part));
+            part
         }
-        (nodes, scales, bias)
+        let mut out = Vec::with_capacity(groups.len());
+        for (n, channels) in groups.iter().enumerate() {
+            let name = |stem: &str| match groups.len() {
+                1 => format!("encoder.convs.{i}.{stem}"),
+                _ => format!("encoder.convs.{i}.{stem}.{n}"),
+            };
+            let dims = [co, channels.len(), CONV_KERNEL, CONV_KERNEL];
+            if form == ConvWeights::Float {
+                let node = self
+                    .b
+                    .weight_f32(&name("weight"), &dims, &rows(wt, per, channels));
+                out.push(vec![ConvPart::F32 { node }]);
+                continue;
+            }
+            let mut parts = Vec::with_capacity(2);
+            let u8_parts = std::iter::once(("weight_quantized", &wq, &scales))
+                .chain(residual.iter().map(|(q, s)| ("weight_residual", q, s)));
+            for (k, (stem, q, s)) in u8_parts.enumerate() {
+                let wname = name(stem);
+                self.q.push(QuantParam {
+                    tensor: wname.clone(),
+                    scale: s.clone(),
+                    zero_point: vec![i32::from(quant::WEIGHT_ZERO_POINT); co],
+                    axis: Some(0),
+                });
+                let node = match k {
+                    0 => self.b.weight_u8(&wname, &dims, rows(q, per, channels)),
+                    // A second stored form of weights already counted.
+                    _ => self
+                        .b
+                        .weight_u8_extra(&wname, &dims, rows(q, per, channels)),
+                };
+                parts.push(ConvPart::U8 {
+                    node,
+                    scales: s.clone(),
+                });
+            }
+            if form == ConvWeights::U8ResidualWeightOnly {
+                // Both parts back to f32 and added: constants, folded at load.
+                let mut sum: Option<String> = None;
+                for p in parts {
+                    let ConvPart::U8 { node, scales } = p else {
+                        unreachable!("only u8 parts were made")
+                    };
+                    let s = self.b.const_f32("w_scale", &[co], &scales);
+                    let z = self
+                        .b
+                        .const_u8("w_zp", &[co], &vec![quant::WEIGHT_ZERO_POINT; co]);
+                    let wf = self.b.op(
+                        "DequantizeLinear",
+                        &[&node, &s, &z],
+                        vec![("axis", Attr::Int(0))],
+                    );
+                    sum = Some(match sum {
+                        None => wf,
+                        Some(a) => self.b.op("Add", &[&a, &wf], vec![]),
+                    });
+                }
+                let node = sum.expect("the residual forms make two parts");
+                out.push(vec![ConvPart::F32 { node }]);
+                continue;
+            }
+            out.push(parts);
+        }
+        (out, bias)
     }
 
     /// Quantise the ReLU output `x` (`[1, c, h, w]`, channel maxima `maxima`) to u8 with zero
@@ -582,8 +651,16 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let mut x_scale = IMAGE_SCALE;
             let mut x_zp = IMAGE_ZERO_POINT;
             for (i, (co, st)) in layers() {
-                let (wns, w_scales, bias) = g.conv_weight_u8(i, co, &[(0..c_in).collect()]);
-                let wn = &wns[0];
+                let (mut parts, bias) =
+                    g.conv_weights(i, co, &[(0..c_in).collect()], ConvWeights::U8);
+                let Some(ConvPart::U8 {
+                    node: wn,
+                    scales: w_scales,
+                }) = parts[0].pop()
+                else {
+                    unreachable!("ConvWeights::U8 gives one u8 part")
+                };
+                let wn = &wn;
                 // Output zero point 0 on u8: the saturation at 0 is the ReLU. Where no ReLU
                 // follows the conv directly (FiLM comes first, or a keypoint head's last layer):
                 // symmetric around 128 instead.
@@ -693,24 +770,43 @@ pub fn frame(spec: &ModelSpec, w: &Weights, forms: Forms, cal: &Calibration) -> 
             let mut xf = String::new();
             for (i, (co, st)) in layers() {
                 let groups: Vec<Vec<usize>> = x.iter().map(|m| m.channels.clone()).collect();
-                let (wns, w_scales, bias) = g.conv_weight_u8(i, co, &groups);
+                let form = match keypoints && i == last {
+                    true => forms.keypoint_conv,
+                    false => forms.conv_weights,
+                };
+                let (parts, bias) = g.conv_weights(i, co, &groups, form);
                 let bn =
                     g.b.weight_f32(&format!("encoder.convs.{i}.bias"), &[1, co, 1, 1], &bias);
-                let mut sum = String::new();
-                for (n, (m, wn)) in x.iter().zip(&wns).enumerate() {
+                let mut sum: Option<String> = None;
+                for (m, parts) in x.iter().zip(&parts) {
                     let xz = g.b.const_u8("x_zp", &[], &[m.zero_point]);
-                    let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
-                    let acc =
-                        g.b.op("ConvInteger", &[&m.node, wn, &xz, &wz], conv_attrs(st));
-                    let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
-                    let s: Vec<f32> = w_scales.iter().map(|w| w * m.scale).collect();
-                    let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
-                    let part = g.b.op("Mul", &[&accf, &sn], vec![]);
-                    sum = match n {
-                        0 => part,
-                        _ => g.b.op("Add", &[&sum, &part], vec![]),
-                    };
+                    for p in parts {
+                        let part = match p {
+                            ConvPart::U8 { node, scales } => {
+                                let wz = g.b.const_u8("w_zp", &[], &[quant::WEIGHT_ZERO_POINT]);
+                                let acc = g.b.op(
+                                    "ConvInteger",
+                                    &[&m.node, node, &xz, &wz],
+                                    conv_attrs(st),
+                                );
+                                let accf = g.b.op("Cast", &[&acc], vec![("to", Attr::Int(1))]);
+                                let s: Vec<f32> = scales.iter().map(|w| w * m.scale).collect();
+                                let sn = g.b.const_f32("scale", &[1, co, 1, 1], &s);
+                                g.b.op("Mul", &[&accf, &sn], vec![])
+                            }
+                            ConvPart::F32 { node } => {
+                                let xs = g.b.const_f32("x_scale", &[], &[m.scale]);
+                                let xf = g.b.op("DequantizeLinear", &[&m.node, &xs, &xz], vec![]);
+                                g.b.op("Conv", &[&xf, node], conv_attrs(st))
+                            }
+                        };
+                        sum = Some(match sum {
+                            None => part,
+                            Some(s) => g.b.op("Add", &[&s, &part], vec![]),
+                        });
+                    }
                 }
+                let sum = sum.expect("a conv has at least one input channel group");
                 let mut y = g.b.op("Add", &[&sum, &bn], vec![]);
                 if let Some(q) = &instruction {
                     y = g.film(&y, q, i, co);

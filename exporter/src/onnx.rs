@@ -153,6 +153,12 @@ impl Builder {
         self.init(name.to_string(), dims, DataType::Uint8, data)
     }
 
+    /// A second stored form of a weight already counted in [`Builder::parameters`] (a u8
+    /// rounding residual), in u8 under `name`.
+    pub fn weight_u8_extra(&mut self, name: &str, dims: &[usize], data: Vec<u8>) -> String {
+        self.init(name.to_string(), dims, DataType::Uint8, data)
+    }
+
     /// Add a node with one output named after `hint`; returns the output name.
     pub fn op(&mut self, op_type: &str, inputs: &[&str], attrs: Vec<(&str, Attr)>) -> String {
         let out = self.fresh(&op_type.to_ascii_lowercase());

@@ -32,11 +32,34 @@ pub enum ConvForm {
     Integer,
 }
 
+/// How a conv layer's weights are stored and computed in the [`ConvForm::Integer`] chain. The
+/// input is the previous layer's u8 map (or the u8 image) in every form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvWeights {
+    /// u8 weights per output channel, one `ConvInteger`.
+    U8,
+    /// u8 weights plus their u8 rounding residual ([`per_row_u8_residual`]), a `ConvInteger`
+    /// each on the same input, the dequantised sums added: about 15 bits of weight for 2 bytes,
+    /// twice the integer conv's time.
+    U8Residual,
+    /// The same two u8 tensors, dequantised and added into f32 weights (constants: tract folds
+    /// them at load), an f32 `Conv` on the dequantised input: the residual's precision in 2
+    /// bytes, f32 compute.
+    U8ResidualWeightOnly,
+    /// f32 weights (4 bytes), an f32 `Conv` on the dequantised input.
+    Float,
+}
+
 /// The form of each layer kind in a bundle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Forms {
     /// Image encoder convs.
     pub conv: ConvForm,
+    /// Weights of the conv layers in the `Integer` chain, but the last of a spatial-softmax head.
+    pub conv_weights: ConvWeights,
+    /// Weights of a spatial-softmax head's last conv (its output is the keypoint logits, where a
+    /// small error moves a keypoint) in the `Integer` chain.
+    pub keypoint_conv: ConvWeights,
     /// Image encoder fully connected layer after a flatten head (its input is the last conv's
     /// feature map).
     pub encoder_fc: LinearForm,
@@ -63,6 +86,8 @@ impl Forms {
     /// Every layer in f32.
     pub const FP32: Forms = Forms {
         conv: ConvForm::Float,
+        conv_weights: ConvWeights::Float,
+        keypoint_conv: ConvWeights::Float,
         encoder_fc: LinearForm::Float,
         keypoint_fc: LinearForm::Float,
         scorer: LinearForm::Float,
@@ -77,6 +102,8 @@ impl Forms {
     /// Every conv and linear layer in int8 compute.
     pub const ALL_INT8: Forms = Forms {
         conv: ConvForm::Integer,
+        conv_weights: ConvWeights::U8,
+        keypoint_conv: ConvWeights::U8,
         encoder_fc: LinearForm::DynamicInt8,
         keypoint_fc: LinearForm::DynamicInt8,
         scorer: LinearForm::DynamicInt8,
@@ -103,7 +130,17 @@ impl Forms {
     /// The keypoint head's fc stays f32 outright (`[2·c, D]`, 32 KB for the demo model): each
     /// frame embedding is a weighted sum of 64 image coordinates, and u8 weights on them (even
     /// weight-only) moved the frozen-encoder demo model's gripper logit across 0 near a grasp.
+    /// The conv weights carry their u8 rounding residual (2 bytes a weight): u8 alone moved the
+    /// 64-frame demo model's grasps and releases against its fp32 bundle on 400 recorded
+    /// demonstrations (11 episodes with a switch more or fewer, one two ticks early), almost all
+    /// of it the convs' weights, most of that the last conv's (the keypoint logits). Layers
+    /// before the last stay integer convs, two `ConvInteger`s each; the keypoint conv computes
+    /// in f32 from its two u8 tensors (tract's f32 conv is faster there than two integer ones,
+    /// and the integer form gives the same numbers): 5 episodes, every switch within a tick,
+    /// tick p50 17.9 → 15.6 ms, bundle 3.30× → 3.15× smaller than fp32 (crate docs).
     pub const INT8: Forms = Forms {
+        conv_weights: ConvWeights::U8Residual,
+        keypoint_conv: ConvWeights::U8ResidualWeightOnly,
         keypoint_fc: LinearForm::Float,
         scorer: LinearForm::WeightOnly,
         action_io: LinearForm::Float,
@@ -155,6 +192,26 @@ pub fn per_row_u8(w: &[f32], rows: usize, per_row: usize) -> (Vec<u8>, Vec<f32>)
         scales.push(s);
     }
     (out, scales)
+}
+
+/// The rounding residual of [`per_row_u8`]'s `(q, scales)` for `w`, quantised per row to u8
+/// around 128 the same way: `w ≈ s·(q − 128) + r·(q_r − 128)` with `r ≈ s/254`, so a weight is
+/// within `r/2` instead of `s/2`. Rows whose residual is all zero get scale 1 (and 128s).
+pub fn per_row_u8_residual(
+    w: &[f32],
+    per_row: usize,
+    q: &[u8],
+    scales: &[f32],
+) -> (Vec<u8>, Vec<f32>) {
+    let residual: Vec<f32> = w
+        .iter()
+        .zip(q)
+        .enumerate()
+        .map(|(n, (&v, &b))| {
+            v - scales[n / per_row] * (f32::from(b) - f32::from(WEIGHT_ZERO_POINT))
+        })
+        .collect();
+    per_row_u8(&residual, scales.len(), per_row)
 }
 
 /// How much a split must cut a u8 map's rounding noise before [`activation_groups`] makes it.
@@ -216,6 +273,29 @@ mod tests {
                 assert!((back - w[r * 2 + c]).abs() <= s[c] / 2.0 + 1e-7);
             }
         }
+    }
+
+    #[test]
+    fn the_residual_part_brings_each_weight_within_half_its_own_step() {
+        // Row 0 max 1.0: step 1/127; 0.3 → 38 steps = 0.29921 (7.9e-4 off), −0.77 → −98 steps
+        // (1.7e-3 off), 0.001 → 0 (1e-3 off). Row 1 all zero: residual 0, scale 1, all 128.
+        let w = [1.0f32, 0.3, -0.77, 0.001, 0.0, 0.0, 0.0, 0.0];
+        let (q, s) = per_row_u8(&w, 2, 4);
+        let (qr, sr) = per_row_u8_residual(&w, 4, &q, &s);
+        assert_eq!(sr[1], 1.0);
+        assert!(qr[4..].iter().all(|&v| v == 128));
+        assert!(sr[0] <= s[0] / 2.0 / 127.0 + 1e-9, "{} vs {}", sr[0], s[0]);
+        let back = |n: usize| {
+            let r = n / 4;
+            (f32::from(q[n]) - 128.0) * s[r] + (f32::from(qr[n]) - 128.0) * sr[r]
+        };
+        for n in 0..8 {
+            let one = ((f32::from(q[n]) - 128.0) * s[n / 4] - w[n]).abs();
+            let two = (back(n) - w[n]).abs();
+            assert!(two <= sr[n / 4].min(s[n / 4]) / 2.0 + 1e-7, "{n}: {two}");
+            assert!(two <= one, "{n}: {two} > {one}");
+        }
+        assert!((back(1) - 0.3).abs() < 1e-5 && (back(3) - 0.001).abs() < 1e-5);
     }
 
     #[test]

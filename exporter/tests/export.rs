@@ -4,7 +4,7 @@ use dynamind_exporter::fixture::{
     random_run, random_weights, run_with_weights, tiny_spec, write_safetensors, write_weights,
 };
 use dynamind_exporter::golden::{self, Value};
-use dynamind_exporter::quant::{ConvForm, Forms};
+use dynamind_exporter::quant::{ConvForm, ConvWeights, Forms};
 use dynamind_exporter::weights::{GOLDEN_FILE, MODEL_FILE, SPEC_FILE};
 use dynamind_exporter::{CalibrationSource, ExportError, ExportOptions, check, export};
 use dynamind_firmware_config::model::{
@@ -220,6 +220,19 @@ fn spatial_softmax_head_exports_both_precisions_within_their_bounds() {
             "conv {i}"
         );
     }
+    // Every conv's weights carry their u8 rounding residual (`Forms::INT8`): the layers before
+    // the last as two ConvIntegers each, the keypoint conv as an f32 Conv on weights made from
+    // its two u8 tensors.
+    for i in 0..=last {
+        for t in ["weight_quantized", "weight_residual"] {
+            let t = format!("encoder.convs.{i}.{t}");
+            assert!(quant(frame, &t).is_some(), "{t}");
+        }
+    }
+    let text = String::from_utf8_lossy(&std::fs::read(b8.join(&frame.file)).unwrap()).into_owned();
+    assert_eq!(text.matches("ConvInteger").count(), 2 * last);
+    // "Conv" counts op types (node and tensor names are lower case): the ConvIntegers and one.
+    assert_eq!(text.matches("Conv").count(), 2 * last + 1);
     // The fc on the keypoint coordinates stays f32 (`Forms::INT8.keypoint_fc`: u8 weights there
     // moved the demo model's gripper logit across 0); the scorer next to it is stored in u8.
     let quantised = |t: &str| quant(frame, t).is_some();
@@ -451,6 +464,91 @@ fn the_qlinearconv_form_kept_for_measurement_still_scales_each_channel_before_fi
             conv.scale
         );
     }
+}
+
+#[test]
+fn the_residual_conv_weights_compute_what_f32_weights_do_and_u8_weights_do_not() {
+    // The same run exported with every conv's weights in each `ConvWeights` form, all on the
+    // same u8 activation maps: the two residual forms (two u8 tensors, about 15 bits) must give
+    // the f32-weight graph's frame outputs far more closely than u8 weights alone do; the integer
+    // one with twice the ConvIntegers, the weight-only one with f32 Convs and none.
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        encoder_head: EncoderHead::SpatialSoftmax,
+        encoder_film: true,
+        ..tiny_spec()
+    };
+    let run = run_dir(tmp.path(), &spec, 13);
+    let g = golden::load(&run.join(GOLDEN_FILE), &spec).unwrap();
+    let layers = spec.conv_channels.len();
+    let mut outputs = Vec::new();
+    for (name, w) in [
+        ("u8", ConvWeights::U8),
+        ("residual", ConvWeights::U8Residual),
+        ("weight_only", ConvWeights::U8ResidualWeightOnly),
+        ("float", ConvWeights::Float),
+    ] {
+        let out = tmp.path().join(name);
+        let o = ExportOptions {
+            forms: Some(Forms {
+                conv_weights: w,
+                keypoint_conv: w,
+                ..Forms::INT8
+            }),
+            ..opts(Precision::Int8)
+        };
+        export(&run, &out, &o).unwrap();
+        let m = check_bundle_against_golden(&run, &out, 0.25);
+        let frame = m.graph(GraphRole::Frame).unwrap();
+        let bytes = std::fs::read(out.join(&frame.file)).unwrap();
+        let text = String::from_utf8_lossy(&bytes);
+        let convs = text.matches("ConvInteger").count();
+        let residuals = (0..layers)
+            .filter(|i| quant(frame, &format!("encoder.convs.{i}.weight_residual")).is_some())
+            .count();
+        let (want_convs, want_residuals) = match w {
+            ConvWeights::U8 => (layers, 0),
+            ConvWeights::U8Residual => (2 * layers, layers),
+            ConvWeights::U8ResidualWeightOnly => (0, layers),
+            ConvWeights::Float => (0, 0),
+        };
+        assert_eq!(convs, want_convs, "{name}: ConvInteger nodes");
+        assert_eq!(residuals, want_residuals, "{name}: residual tensors");
+        let plan = check::load(GraphRole::Frame, &bytes).unwrap();
+        let got: Vec<f32> = g.cases[&GraphRole::Frame]
+            .iter()
+            .flat_map(|c| {
+                check::run(&plan, &spec, GraphRole::Frame, c)
+                    .unwrap()
+                    .concat()
+            })
+            .collect();
+        outputs.push((name, got));
+    }
+    let off = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    };
+    let float = &outputs[3].1;
+    let u8_off = off(&outputs[0].1, float);
+    assert!(u8_off > 1e-4, "u8 weights change nothing here: {u8_off}");
+    // Not 0: a weight change of 1e-5 still moves an activation across a u8 rounding step now
+    // and then (measured here: both residual forms 3.6e-4 from f32 weights, u8 3.2e-3).
+    for (name, v) in &outputs[1..3] {
+        let d = off(v, float);
+        assert!(
+            d * 5.0 < u8_off,
+            "{name}: {d} from f32 weights, u8 {u8_off}"
+        );
+    }
+    // The integer and the weight-only residual form are one set of weights (9e-6 apart here).
+    let both = off(&outputs[1].1, &outputs[2].1);
+    assert!(
+        both * 100.0 < u8_off,
+        "residual forms {both} apart, u8 {u8_off}"
+    );
 }
 
 #[test]
