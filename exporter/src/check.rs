@@ -194,6 +194,14 @@ pub const MAX_GRIPPER_SWITCH_SHIFT_TICKS: usize = 1;
 /// error at 13 does not.
 pub const GRIPPER_LOGIT_MARGIN: f32 = 4.0;
 
+/// On many episodes against a reference bundle ([`EndToEnd::failures_against_reference`]): a
+/// tick where the two gripper decisions differ is a flicker the reference itself was on the edge
+/// of when its logit is within this of 0, and a disagreement otherwise. Measured on 400 recorded
+/// demonstrations against the fp32 bundle (session 28): every differing tick of the int8 bundle
+/// with residual conv weights had the fp32 logit within 0.33 of 0 (15 of 16 within 0.13); with
+/// u8 conv weights two had it at −0.63 and −1.96 (a push grasped two ticks early).
+pub const UNDECIDED_LOGIT: f32 = 0.5;
+
 /// A bundle's actions on whole golden episodes, tick by tick, against the golden's (the bundle's
 /// own outputs fed back through the rings, as the runtime runs it), split into what the arm
 /// acts on:
@@ -230,6 +238,9 @@ pub struct EndToEnd {
     pub unmatched: Vec<(usize, usize, usize)>,
     /// Bundle outputs that were NaN or infinite (the runtime holds the arm on one), any tick.
     pub non_finite: usize,
+    /// Ticks whose gripper decision differs from the golden's: (episode, tick, golden logit,
+    /// bundle logit).
+    pub differing: Vec<(usize, usize, f32, f32)>,
 }
 
 /// Ticks at which the gripper decision (`logit > 0`) changes, starting open.
@@ -277,7 +288,11 @@ impl EndToEnd {
                         let clamped = abs_error(b.clamp(-m, m), g.clamp(-m, m));
                         worse(&mut self.steady_logit_max_abs, clamped, t);
                     }
-                    self.agreeing_ticks += usize::from(gripper_closes(b) == gripper_closes(g));
+                    if gripper_closes(b) == gripper_closes(g) {
+                        self.agreeing_ticks += 1;
+                    } else {
+                        self.differing.push((e, t, g, b));
+                    }
                 }
             }
         }
@@ -302,6 +317,16 @@ impl EndToEnd {
     /// the per-graph gate. The runtime's `tests/demo_bundle.rs` holds the demo bundle to these.
     pub fn int8_failures(&self, opts: &crate::ExportOptions) -> Vec<String> {
         self.failures(
+            2.0 * opts.int8_max_abs_error,
+            opts.int8_min_gripper_agreement,
+        )
+    }
+
+    /// [`Self::failures_against_reference`] at the int8 end-to-end bounds of
+    /// [`Self::int8_failures`]. The runtime's `tests/demo_bundle.rs` holds the demo int8 bundle to
+    /// these against the fp32 one on the sim expert's episodes.
+    pub fn int8_failures_against_reference(&self, opts: &crate::ExportOptions) -> Vec<String> {
+        self.failures_against_reference(
             2.0 * opts.int8_max_abs_error,
             opts.int8_min_gripper_agreement,
         )
@@ -350,6 +375,38 @@ impl EndToEnd {
                 "a gripper switch moved {} ticks (bound {MAX_GRIPPER_SWITCH_SHIFT_TICKS})",
                 self.max_switch_shift
             ));
+        }
+        out
+    }
+
+    /// [`Self::failures`] for many recorded episodes with a reference bundle's actions as the
+    /// golden: an episode with a switch more or fewer fails only where some tick deciding
+    /// differently is not a flicker at the reference's edge (its logit within
+    /// [`UNDECIDED_LOGIT`] of 0); such a tick fails wherever it is. Every other bound as there.
+    pub fn failures_against_reference(&self, max_abs: f32, min_agreement: f32) -> Vec<String> {
+        // A NaN reference logit decides nothing it could be excused by.
+        let sure = |g: f32| g.is_nan() || g.abs() > UNDECIDED_LOGIT;
+        let decided = |e: usize| {
+            self.differing
+                .iter()
+                .any(|&(de, _, g, _)| de == e && sure(g))
+        };
+        let strict = EndToEnd {
+            unmatched: self
+                .unmatched
+                .iter()
+                .copied()
+                .filter(|&(e, _, _)| decided(e))
+                .collect(),
+            ..self.clone()
+        };
+        let mut out = strict.failures(max_abs, min_agreement);
+        for &(e, t, g, b) in &self.differing {
+            if sure(g) {
+                out.push(format!(
+                    "episode {e} tick {t}: the reference's gripper logit {g} decides, the bundle's {b} decides otherwise (undecided only within ±{UNDECIDED_LOGIT})"
+                ));
+            }
         }
         out
     }
@@ -488,6 +545,45 @@ mod tests {
         let mut e = EndToEnd::default();
         e.add_episode(&actions(&GOLDEN), &actions(&held), 3);
         assert_eq!(e.unmatched, vec![(0, 2, 1)], "{e}");
+    }
+
+    /// Against a reference bundle, a lone flip where the reference's logit is within
+    /// `UNDECIDED_LOGIT` of 0 passes; the same flip where it is sure fails, and so does a switch
+    /// two ticks off however undecided the reference was there.
+    #[test]
+    fn against_a_reference_only_flickers_at_its_edge_pass() {
+        let reference = [-6.0, -2.0, -0.2, -3.0, 3.0, 6.0, 6.0, 6.0, -3.0, -6.0];
+        let mut got = reference;
+        got[2] = 0.1;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&reference), &actions(&got), 3);
+        assert_eq!(e.unmatched, vec![(0, 2, 4)]);
+        assert_eq!(e.differing, vec![(0, 2, -0.2, 0.1)]);
+        assert_eq!(e.failures(10.0, 0.0).len(), 1);
+        assert!(e.failures_against_reference(10.0, 0.0).is_empty(), "{e}");
+        let mut sure = reference;
+        sure[1] = 0.1;
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&reference), &actions(&sure), 3);
+        let f = e.failures_against_reference(10.0, 0.0);
+        assert_eq!(f.len(), 2, "{f:?}");
+        assert!(
+            f[0].contains("episode 0: the golden switches the gripper 2 times"),
+            "{f:?}"
+        );
+        assert!(
+            f[1].contains("tick 1: the reference's gripper logit -2 decides"),
+            "{f:?}"
+        );
+        // The grasp two ticks late, at reference logits of 0.3 and 0.4.
+        let edge = [-6.0, -2.0, 0.3, 0.4, 3.0, 6.0, 6.0, 6.0, -3.0, -6.0];
+        let mut late = edge;
+        (late[2], late[3]) = (-0.1, -0.1);
+        let mut e = EndToEnd::default();
+        e.add_episode(&actions(&edge), &actions(&late), 3);
+        let f = e.failures_against_reference(10.0, 0.0);
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert!(f[0].contains("moved 2 ticks"), "{f:?}");
     }
 
     #[test]

@@ -94,6 +94,78 @@ fn int8_demo_bundle_stays_close_to_the_trainers_golden_end_to_end() {
     );
 }
 
+/// Expert episodes for [`int8_demo_bundle_follows_the_fp32_bundle_on_expert_episodes`]: the four
+/// single-stage families of the demo model, training phrasings, from the closed-loop evaluation's
+/// seed (the model was trained on seed 5's). Fewer on aarch64, where the tests run emulated.
+const EXPERT_EPISODES: usize = if cfg!(target_arch = "aarch64") {
+    8
+} else {
+    100
+};
+
+/// `(reference, bundle)` actions of the `reference` and `bundle` engines on the sim expert's
+/// recorded frames, each engine's own commands fed back: the same comparison as the golden's,
+/// with the fp32 bundle (within 1e-4 of the trainer's golden, above) in the trainer's place.
+fn against_reference(reference: &Path, bundle: &Path, episodes: usize) -> EndToEnd {
+    use dynamind_sim::dataset::{self, Split};
+    use dynamind_sim::tasks::TaskFamily;
+    let (mut r, mut b) = (
+        Engine::load(reference).unwrap(),
+        Engine::load(bundle).unwrap(),
+    );
+    assert_eq!(r.spec(), b.spec());
+    let spec = b.spec().clone();
+    let camera = dynamind_sim::camera::Camera::new(
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    );
+    let cfg = dynamind_sim::default_config();
+    let families = [
+        TaskFamily::Reach,
+        TaskFamily::PickPlaceBin,
+        TaskFamily::PickPlaceZone,
+        TaskFamily::Push,
+    ];
+    let a = b.action_dim();
+    let mut e2e = EndToEnd::default();
+    for i in 0..episodes {
+        let (task, phrasing, seed) = dataset::episode_plan(&families, i, 1000, Split::Train);
+        let ep = dataset::record_episode(&cfg, &task, phrasing, seed, camera, 0);
+        let (mut want, mut got) = (Vec::new(), Vec::new());
+        for (engine, out) in [(&mut r, &mut want), (&mut b, &mut got)] {
+            engine.reset(&ep.info.instruction).unwrap();
+            for img in ep.frames.chunks_exact(engine.image_len()) {
+                out.extend_from_slice(engine.step(img).unwrap());
+            }
+        }
+        e2e.add_episode(&want, &got, a);
+    }
+    e2e
+}
+
+/// The golden's two episodes have one gripper switch; on many episodes an int8 bundle can
+/// flicker where the fp32 model itself is on the edge (u8 conv weights did on 5–11 of 400
+/// recorded demonstrations, and moved a push's grasp two ticks). Held here against the fp32 bundle
+/// on the sim expert's episodes to [`EndToEnd::int8_failures_against_reference`]: the int8 bounds
+/// above, except that an episode with a switch more or fewer passes when every tick deciding
+/// differently has the fp32 logit within `check::UNDECIDED_LOGIT` (0.5) of 0.
+#[test]
+fn int8_demo_bundle_follows_the_fp32_bundle_on_expert_episodes() {
+    let e2e = against_reference(
+        &repo().join("runtime/bundles/demo-fp32"),
+        &repo().join("runtime/bundles/demo-int8"),
+        EXPERT_EPISODES,
+    );
+    println!("int8 against fp32 on {EXPERT_EPISODES} expert episodes: {e2e}");
+    let failures =
+        e2e.int8_failures_against_reference(&dynamind_exporter::ExportOptions::default());
+    assert!(failures.is_empty(), "{failures:#?}\n{e2e}");
+    assert!(
+        e2e.switches >= EXPERT_EPISODES / 2,
+        "the episodes exercise the gripper: {e2e}"
+    );
+}
+
 /// The bundle built into the binary is the committed demo-int8, byte for byte in effect: the same
 /// spec and the same actions, tick by tick (12 ticks: three window closes at C = 4 — enough to
 /// tell two bundles apart, and cheap under the aarch64 emulator).
