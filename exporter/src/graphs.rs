@@ -196,7 +196,8 @@ impl<'a> G<'a> {
                 out.push(vec![ConvPart::F32 { node }]);
                 continue;
             }
-            let mut parts = Vec::with_capacity(2);
+            // (node, per-output-channel scales) of the u8 weights and of their residual.
+            let mut u8s = Vec::with_capacity(2);
             let u8_parts = std::iter::once(("weight_quantized", &wq, &scales))
                 .chain(residual.iter().map(|(q, s)| ("weight_residual", q, s)));
             for (k, (stem, q, s)) in u8_parts.enumerate() {
@@ -214,39 +215,40 @@ impl<'a> G<'a> {
                         .b
                         .weight_u8_extra(&wname, &dims, rows(q, per, channels)),
                 };
-                parts.push(ConvPart::U8 {
-                    node,
-                    scales: s.clone(),
-                });
+                u8s.push((node, s.clone()));
             }
-            if form == ConvWeights::U8ResidualWeightOnly {
-                // Both parts back to f32 and added: constants, folded at load.
-                let mut sum: Option<String> = None;
-                for p in parts {
-                    let ConvPart::U8 { node, scales } = p else {
-                        unreachable!("only u8 parts were made")
-                    };
-                    let s = self.b.const_f32("w_scale", &[co], &scales);
-                    let z = self
-                        .b
-                        .const_u8("w_zp", &[co], &vec![quant::WEIGHT_ZERO_POINT; co]);
-                    let wf = self.b.op(
-                        "DequantizeLinear",
-                        &[&node, &s, &z],
-                        vec![("axis", Attr::Int(0))],
-                    );
-                    sum = Some(match sum {
-                        None => wf,
-                        Some(a) => self.b.op("Add", &[&a, &wf], vec![]),
-                    });
+            out.push(match form {
+                ConvWeights::U8ResidualWeightOnly => {
+                    // Both tensors back to f32 and added: constants, folded at load.
+                    let mut node = self.dequantized_weight(&u8s[0].0, &u8s[0].1, 0);
+                    for (r, rs) in &u8s[1..] {
+                        let rf = self.dequantized_weight(r, rs, 0);
+                        node = self.b.op("Add", &[&node, &rf], vec![]);
+                    }
+                    vec![ConvPart::F32 { node }]
                 }
-                let node = sum.expect("the residual forms make two parts");
-                out.push(vec![ConvPart::F32 { node }]);
-                continue;
-            }
-            out.push(parts);
+                _ => u8s
+                    .into_iter()
+                    .map(|(node, scales)| ConvPart::U8 { node, scales })
+                    .collect(),
+            });
         }
         (out, bias)
+    }
+
+    /// `DequantizeLinear` of the u8 weight `node` (zero point [`quant::WEIGHT_ZERO_POINT`]) with
+    /// one scale per index of its `axis`: a constant in f32, which tract folds at load.
+    fn dequantized_weight(&mut self, node: &str, scales: &[f32], axis: i64) -> String {
+        let n = scales.len();
+        let s = self.b.const_f32("w_scale", &[n], scales);
+        let z = self
+            .b
+            .const_u8("w_zp", &[n], &vec![quant::WEIGHT_ZERO_POINT; n]);
+        self.b.op(
+            "DequantizeLinear",
+            &[node, &s, &z],
+            vec![("axis", Attr::Int(axis))],
+        )
     }
 
     /// Quantise the ReLU output `x` (`[1, c, h, w]`, channel maxima `maxima`) to u8 with zero
@@ -374,15 +376,7 @@ impl<'a> G<'a> {
             }
             LinearForm::WeightOnly => {
                 let (w, scales) = self.quantized_weight(name, wdata, din, dout);
-                let s = self.b.const_f32("w_scale", &[dout], &scales);
-                let z = self
-                    .b
-                    .const_u8("w_zp", &[dout], &vec![quant::WEIGHT_ZERO_POINT; dout]);
-                let wf = self.b.op(
-                    "DequantizeLinear",
-                    &[&w, &s, &z],
-                    vec![("axis", Attr::Int(1))],
-                );
+                let wf = self.dequantized_weight(&w, &scales, 1);
                 let y = self.b.op("MatMul", &[x, &wf], vec![]);
                 self.b.op("Add", &[&y, &bias], vec![])
             }
