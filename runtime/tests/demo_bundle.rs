@@ -19,6 +19,21 @@ fn repo() -> PathBuf {
         .to_path_buf()
 }
 
+/// `engine`'s actions on one episode's `images`, tick-major, from a reset with `instruction`, its
+/// own commands fed back through its rings.
+fn episode_actions<'a>(
+    engine: &mut Engine,
+    instruction: &str,
+    images: impl IntoIterator<Item = &'a [u8]>,
+) -> Vec<f32> {
+    engine.reset(instruction).unwrap();
+    let mut out = Vec::new();
+    for img in images {
+        out.extend_from_slice(engine.step(img).unwrap());
+    }
+    out
+}
+
 /// The engine's actions on the golden episodes (its own outputs fed back through its rings)
 /// against the trainer's, tick by tick.
 fn end_to_end(bundle: &Path) -> (Precision, EndToEnd) {
@@ -34,13 +49,13 @@ fn end_to_end(bundle: &Path) -> (Precision, EndToEnd) {
     let a = engine.action_dim();
     let mut e2e = EndToEnd::default();
     for ep in &episodes {
-        engine.reset(&ep.instruction).unwrap();
-        let (mut got, mut want) = (Vec::new(), Vec::new());
-        for (img, w) in ep.images.iter().zip(&ep.actions) {
-            got.extend_from_slice(engine.step(img).unwrap());
-            want.extend_from_slice(w);
-        }
-        e2e.add_episode(&want, &got, a);
+        let ticks = ep.images.len().min(ep.actions.len());
+        let got = episode_actions(
+            &mut engine,
+            &ep.instruction,
+            ep.images[..ticks].iter().map(Vec::as_slice),
+        );
+        e2e.add_episode(&ep.actions[..ticks].concat(), &got, a);
     }
     println!("{}: {e2e}", bundle.display());
     (engine.precision(), e2e)
@@ -126,18 +141,14 @@ fn against_reference(reference: &Path, bundle: &Path, episodes: usize) -> EndToE
         TaskFamily::PickPlaceZone,
         TaskFamily::Push,
     ];
-    let a = b.action_dim();
+    let (a, image_len) = (b.action_dim(), b.image_len());
     let mut e2e = EndToEnd::default();
     for i in 0..episodes {
         let (task, phrasing, seed) = dataset::episode_plan(&families, i, 1000, Split::Train);
         let ep = dataset::record_episode(&cfg, &task, phrasing, seed, camera, 0);
-        let (mut want, mut got) = (Vec::new(), Vec::new());
-        for (engine, out) in [(&mut r, &mut want), (&mut b, &mut got)] {
-            engine.reset(&ep.info.instruction).unwrap();
-            for img in ep.frames.chunks_exact(engine.image_len()) {
-                out.extend_from_slice(engine.step(img).unwrap());
-            }
-        }
+        let images = || ep.frames.chunks_exact(image_len);
+        let want = episode_actions(&mut r, &ep.info.instruction, images());
+        let got = episode_actions(&mut b, &ep.info.instruction, images());
         e2e.add_episode(&want, &got, a);
     }
     e2e
