@@ -167,6 +167,16 @@ pub struct TrainConfig {
     /// the instruction and the layout say where to go) relative to every other tick's 1.
     #[serde(default = "one")]
     pub first_window_action_weight: f32,
+    /// Weight of the action loss on ticks within `grip_event_ticks` of a grasp or a release
+    /// (a tick whose demonstrated gripper command differs from the tick before, in the same
+    /// segment) relative to every other tick's 1: the ticks where the arm must stop on the
+    /// block, hold while the fingers close, and only then carry. Where a tick is also in the
+    /// first window the larger weight counts.
+    #[serde(default = "one")]
+    pub grip_event_action_weight: f32,
+    /// How many ticks before and after a gripper switch `grip_event_action_weight` covers.
+    #[serde(default = "default_grip_event_ticks")]
+    pub grip_event_ticks: usize,
     /// The encoder stays as pre-training left it: the policy steps take every frame's embedding
     /// from a table computed once ([`Trainer::freeze_encoder`]: each frame of each episode with
     /// its instruction) instead of running the encoder forward and backward on every batch.
@@ -181,6 +191,10 @@ fn one() -> f32 {
 
 fn default_pretrain_frames() -> usize {
     256
+}
+
+fn default_grip_event_ticks() -> usize {
+    2
 }
 
 impl TrainConfig {
@@ -235,6 +249,8 @@ impl TrainConfig {
             encoder_pretrain_frames: default_pretrain_frames(),
             encoder_pretrain_lr: None,
             first_window_action_weight: 1.0,
+            grip_event_action_weight: 1.0,
+            grip_event_ticks: default_grip_event_ticks(),
             encoder_frozen: false,
         }
     }
@@ -315,6 +331,7 @@ impl TrainConfig {
                 "first_window_action_weight",
                 self.first_window_action_weight,
             ),
+            ("grip_event_action_weight", self.grip_event_action_weight),
         ] {
             if !(x >= 0.0 && x.is_finite()) {
                 return Err(format!("{name} = {x}: must be finite and ≥ 0"));
@@ -627,8 +644,7 @@ pub fn batch_losses(
         let pred = model
             .actor
             .act(state, proprio_in.map(|p| pick_per_row(p, &newest)));
-        let weights =
-            action_tick_weights(&ticks, &batch.at_start, c, cfg.first_window_action_weight);
+        let weights = action_tick_weights(&ticks, batch, c, cfg);
         action_losses(
             pred,
             tensor(target, [m, a], device),
@@ -654,18 +670,38 @@ pub fn batch_losses(
     }
 }
 
-/// The action loss weight of each trained tick `(segment, tick)`: `first` for a tick of an
-/// episode's first window (its segment starts at the episode start and the tick is before `c`),
-/// 1 for every other.
+/// The action loss weight of each trained tick `(segment, tick)`: `first_window_action_weight`
+/// for a tick of an episode's first window (its segment starts at the episode start and the tick
+/// is before `c`), `grip_event_action_weight` for a tick within `grip_event_ticks` of a gripper
+/// switch of the demonstration in the same segment (valid ticks only), the larger of the two
+/// where both apply, 1 for every other.
 pub fn action_tick_weights(
     ticks: &[(usize, usize)],
-    at_start: &[bool],
+    batch: &Batch,
     c: usize,
-    first: f32,
+    cfg: &TrainConfig,
 ) -> Vec<f32> {
+    let (t, a, r) = (batch.t, cfg.spec.action_dim(), cfg.grip_event_ticks);
+    // Demonstrated gripper commands are 1.0 (close) or 0.0 (open).
+    let closes = |i: usize| batch.targets[i * a + a - 1] > 0.5;
+    let switch_at = |bi: usize, s: usize| {
+        let i = bi * t + s;
+        s > 0 && batch.valid[i] && batch.valid[i - 1] && closes(i) != closes(i - 1)
+    };
     ticks
         .iter()
-        .map(|&(bi, tau)| if at_start[bi] && tau < c { first } else { 1.0 })
+        .map(|&(bi, tau)| {
+            let mut w = 1.0f32;
+            if batch.at_start[bi] && tau < c {
+                w = w.max(cfg.first_window_action_weight);
+            }
+            if cfg.grip_event_action_weight != 1.0
+                && (tau.saturating_sub(r)..(tau + r + 1).min(t)).any(|s| switch_at(bi, s))
+            {
+                w = w.max(cfg.grip_event_action_weight);
+            }
+            w
+        })
         .collect()
 }
 
@@ -1494,25 +1530,84 @@ mod tests {
         (host(e), host(act))
     }
 
+    /// Two segments of `t` ticks whose demonstrated gripper commands are `grips` (joints 0),
+    /// `valid` as given, segment 0 starting at its episode's start.
+    fn gripper_batch(grips: &[f32], valid: &[bool], t: usize, a: usize) -> Batch {
+        let n = grips.len();
+        Batch {
+            b: n / t,
+            t,
+            pixels: Vec::new(),
+            actions: vec![0.0; n * a],
+            targets: grips
+                .iter()
+                .flat_map(|&g| std::iter::repeat_n(0.0, a - 1).chain([g]))
+                .collect(),
+            q: Vec::new(),
+            valid: valid.to_vec(),
+            at_start: vec![true, false],
+            imitate: vec![true; n],
+            target_xy: Vec::new(),
+            blocks_xy: Vec::new(),
+            dest_xy: Vec::new(),
+            joints: Vec::new(),
+            origin: Vec::new(),
+            embeddings: None,
+        }
+    }
+
     #[test]
-    fn first_window_ticks_get_their_weight() {
-        // Segment 0 starts at its episode's start, segment 1 later; C = 4.
-        let ticks = [(0, 0), (0, 3), (0, 4), (1, 0), (1, 7)];
-        let w = action_tick_weights(&ticks, &[true, false], 4, 5.0);
-        assert_eq!(w, vec![5.0, 5.0, 1.0, 1.0, 1.0]);
+    fn first_window_and_gripper_switch_ticks_get_their_weights() {
+        let mut cfg = TrainConfig::new(tiny_spec(), 10, 0);
+        let a = cfg.spec.action_dim();
+        // Segment 0 (from its episode's start) closes at tick 5; segment 1 opens at tick 2 and
+        // its padded last tick repeats a closed command, which is no switch. C = 4.
+        let grips = [
+            0., 0., 0., 0., 0., 1., 1., 1., 1., 1., 0., 0., 0., 0., 0., 1.,
+        ];
+        let mut valid = vec![true; 16];
+        valid[15] = false;
+        let batch = gripper_batch(&grips, &valid, 8, a);
+        let ticks = [
+            (0, 0),
+            (0, 3),
+            (0, 4),
+            (0, 6),
+            (0, 7),
+            (1, 0),
+            (1, 1),
+            (1, 3),
+            (1, 4),
+            (1, 6),
+        ];
+        cfg.first_window_action_weight = 5.0;
+        // Off (weight 1) whatever the radius: only the first window counts.
+        cfg.grip_event_ticks = 3;
+        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
+        assert_eq!(w, vec![5., 5., 1., 1., 1., 1., 1., 1., 1., 1.]);
+        cfg.grip_event_action_weight = 3.0;
+        cfg.grip_event_ticks = 1;
+        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
+        assert_eq!(w, vec![5., 5., 3., 3., 1., 1., 3., 3., 1., 1.]);
+        // Both apply at (0, 3) with a radius of 2: the larger weight counts.
+        cfg.grip_event_ticks = 2;
+        cfg.first_window_action_weight = 2.0;
+        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
+        assert_eq!(w, vec![2., 3., 3., 3., 3., 3., 3., 3., 3., 1.]);
         // action_losses divides by the weights' sum: a weighted mean per tick.
         let dev = Device::flex();
         let pred = tensor(vec![1.0, 0.0, 3.0, 0.0], [2, 2], &dev);
         let target = tensor(vec![0.0, 0.0, 0.0, 0.0], [2, 2], &dev);
         let (mse, _) = action_losses(pred, target, tensor(vec![3.0, 1.0], [2], &dev));
         assert!((scalar(&mse) - (3.0 * 1.0 + 9.0) / 4.0).abs() < 1e-6);
-        let mut cfg = TrainConfig::new(tiny_spec(), 10, 0);
-        cfg.first_window_action_weight = f32::INFINITY;
-        assert!(
-            cfg.validate()
-                .unwrap_err()
-                .contains("first_window_action_weight")
-        );
+        for field in ["first_window_action_weight", "grip_event_action_weight"] {
+            let mut bad = TrainConfig::new(tiny_spec(), 10, 0);
+            match field {
+                "first_window_action_weight" => bad.first_window_action_weight = f32::INFINITY,
+                _ => bad.grip_event_action_weight = -1.0,
+            }
+            assert!(bad.validate().unwrap_err().contains(field), "{field}");
+        }
     }
 
     #[test]
@@ -1847,11 +1942,13 @@ mod tests {
                 old.encoder_pretrain_steps,
                 old.loss_weights.joints_aux,
                 old.first_window_action_weight,
+                old.grip_event_action_weight,
+                old.grip_event_ticks,
                 old.loss_weights.frame_target_aux,
                 old.spec.encoder_film,
                 old.pretrain_lr()
             ),
-            (1.0, 0, 0.0, 1.0, 0.0, false, old.lr)
+            (1.0, 0, 0.0, 1.0, 1.0, 2, 0.0, false, old.lr)
         );
     }
 }

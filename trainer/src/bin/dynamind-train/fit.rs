@@ -187,6 +187,13 @@ pub struct FitArgs {
     /// Weight of the action loss on each episode's first-window ticks (others weigh 1).
     #[arg(long)]
     first_window_action_weight: Option<f32>,
+    /// Weight of the action loss on ticks near a demonstrated grasp or release (others weigh 1;
+    /// the larger of this and the first-window weight where both apply).
+    #[arg(long)]
+    grip_event_action_weight: Option<f32>,
+    /// Ticks before and after each gripper switch that --grip-event-action-weight covers.
+    #[arg(long)]
+    grip_event_ticks: Option<usize>,
     /// Trained ticks per segment (0 = every tick).
     #[arg(long)]
     actor_ticks: Option<usize>,
@@ -327,6 +334,12 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.first_window_action_weight {
         cfg.first_window_action_weight = x;
+    }
+    if let Some(x) = a.grip_event_action_weight {
+        cfg.grip_event_action_weight = x;
+    }
+    if let Some(n) = a.grip_event_ticks {
+        cfg.grip_event_ticks = n;
     }
     if let Some(n) = a.actor_ticks {
         cfg.actor_ticks = n;
