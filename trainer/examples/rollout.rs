@@ -10,11 +10,13 @@
 //! the episodes got: within `REACH_RADIUS_M` of the first subtask's block, carrying it, success;
 //! for pick-and-place, where the block was first let go relative to its destination region
 //! (inside, outside by how far and in which direction, or never) and at which tick, against the
-//! expert's own demonstration of the same world.
+//! expert's own demonstration of the same world; and for pick-and-place, per succeeded / failed
+//! episodes, how far the block was at the policy's first close and whether that close grasped it.
 //!
 //! `cargo run --release -p dynamind-trainer --example rollout -- RUN FAMILY [EPISODES] [EVERY]`
 
 use burn::tensor::Device;
+use dynamind_firmware_config::model::gripper_closes;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
 use dynamind_sim::expert::Expert;
@@ -52,6 +54,11 @@ fn main() -> anyhow::Result<()> {
     // edge, and the mean gripper output over the last ticks (> 0 closes).
     let mut held_over = [0usize; 3];
     let (mut held_miss_sum, mut held_grip_sum) = (0f32, 0f32);
+    // Pick-and-place, [failed, succeeded]: per episode whose gripper output ever closed before
+    // the first subtask was done, the end effector's distance to the block at that first close
+    // and whether the block was carried within `FIRST_CLOSE_TICKS` of it.
+    const FIRST_CLOSE_TICKS: usize = 3;
+    let mut first_closes: [Vec<(f32, bool)>; 2] = [Vec::new(), Vec::new()];
     for i in 0..n as u64 {
         let s = derive_seed(1000, 1000 * fi + i);
         let mut rng = SimRng::new(s);
@@ -79,6 +86,8 @@ fn main() -> anyhow::Result<()> {
         let (mut near, mut carried) = (false, false);
         let mut released: Option<(usize, [f32; 2])> = None;
         let mut grips: Vec<f32> = Vec::new();
+        let mut first_close: Option<(usize, f32)> = None;
+        let mut grasped_by_first_close = false;
         let destination = |w: &dynamind_sim::world::World| match task.subtasks[0].kind {
             SubtaskKind::PickPlaceBin => Some(w.bin()),
             SubtaskKind::PickPlaceZone(z) => Some(w.zone(z)),
@@ -104,6 +113,13 @@ fn main() -> anyhow::Result<()> {
             if w.subtasks_done() == 0 {
                 near |= dist < dynamind_sim::world::REACH_RADIUS_M;
                 carried |= w.carried() == Some(bi);
+                if first_close.is_none() && !carried && gripper_closes(rec.action[3]) {
+                    first_close = Some((env.steps(), dist));
+                }
+                if let Some((t0, _)) = first_close {
+                    grasped_by_first_close |=
+                        w.carried() == Some(bi) && env.steps() <= t0 + FIRST_CLOSE_TICKS;
+                }
             }
             note_release(w, carried, &mut released, env.steps());
             for (j, o) in w.blocks().iter().enumerate() {
@@ -150,6 +166,9 @@ fn main() -> anyhow::Result<()> {
         got_near += usize::from(near);
         got_carried += usize::from(carried);
         got_success += ok;
+        if let (Some((_, d)), Some(_)) = (first_close, destination(env.world())) {
+            first_closes[ok].push((d, grasped_by_first_close));
+        }
         if let (true, Some(region)) = (carried, destination(env.world())) {
             match released {
                 None => {
@@ -239,6 +258,22 @@ fn main() -> anyhow::Result<()> {
         "phases: {n} episodes; within {} m of the first block {got_near}, carried it {got_carried}, succeeded {got_success}",
         dynamind_sim::world::REACH_RADIUS_M
     );
+    for (ok, name) in [(1, "succeeded"), (0, "failed")] {
+        let mut c = first_closes[ok].clone();
+        if c.is_empty() {
+            continue;
+        }
+        c.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let r = dynamind_sim::world::GRASP_RADIUS_M;
+        println!(
+            "grasping, {name}: {} closed the gripper; at the first close the block is {:.3} m away (median), \
+             beyond the {r} m grasp radius in {}; carried within {FIRST_CLOSE_TICKS} ticks of it in {}",
+            c.len(),
+            c[c.len() / 2].0,
+            c.iter().filter(|x| x.0 > r).count(),
+            c.iter().filter(|x| x.1).count(),
+        );
+    }
     if got_carried > 0 && inside + outside + held > 0 {
         let o = outside.max(1) as f32;
         let mean = |v: &[usize]| v.iter().sum::<usize>() as f32 / v.len().max(1) as f32;
