@@ -691,16 +691,15 @@ pub fn action_tick_weights(
     ticks
         .iter()
         .map(|&(bi, tau)| {
-            let mut w = 1.0f32;
-            if batch.at_start[bi] && tau < c {
-                w = w.max(cfg.first_window_action_weight);
+            let first = (batch.at_start[bi] && tau < c).then_some(cfg.first_window_action_weight);
+            let event = (cfg.grip_event_action_weight != 1.0
+                && (tau.saturating_sub(r)..(tau + r + 1).min(t)).any(|s| switch_at(bi, s)))
+            .then_some(cfg.grip_event_action_weight);
+            match (first, event) {
+                (Some(x), Some(y)) => x.max(y),
+                (Some(x), None) | (None, Some(x)) => x,
+                (None, None) => 1.0,
             }
-            if cfg.grip_event_action_weight != 1.0
-                && (tau.saturating_sub(r)..(tau + r + 1).min(t)).any(|s| switch_at(bi, s))
-            {
-                w = w.max(cfg.grip_event_action_weight);
-            }
-            w
         })
         .collect()
 }
@@ -1594,6 +1593,11 @@ mod tests {
         cfg.first_window_action_weight = 2.0;
         let w = action_tick_weights(&ticks, &batch, 4, &cfg);
         assert_eq!(w, vec![2., 3., 3., 3., 3., 3., 3., 3., 3., 1.]);
+        // A weight below 1 lowers its ticks too.
+        cfg.first_window_action_weight = 0.0;
+        cfg.grip_event_action_weight = 0.5;
+        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
+        assert_eq!(w, vec![0., 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.]);
         // action_losses divides by the weights' sum: a weighted mean per tick.
         let dev = Device::flex();
         let pred = tensor(vec![1.0, 0.0, 3.0, 0.0], [2, 2], &dev);
