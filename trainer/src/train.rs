@@ -1579,25 +1579,28 @@ mod tests {
             (1, 4),
             (1, 6),
         ];
-        cfg.first_window_action_weight = 5.0;
-        // Off (weight 1) whatever the radius: only the first window counts.
-        cfg.grip_event_ticks = 3;
-        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
-        assert_eq!(w, vec![5., 5., 1., 1., 1., 1., 1., 1., 1., 1.]);
-        cfg.grip_event_action_weight = 3.0;
-        cfg.grip_event_ticks = 1;
-        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
-        assert_eq!(w, vec![5., 5., 3., 3., 1., 1., 3., 3., 1., 1.]);
-        // Both apply at (0, 3) with a radius of 2: the larger weight counts.
-        cfg.grip_event_ticks = 2;
-        cfg.first_window_action_weight = 2.0;
-        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
-        assert_eq!(w, vec![2., 3., 3., 3., 3., 3., 3., 3., 3., 1.]);
-        // A weight below 1 lowers its ticks too.
-        cfg.first_window_action_weight = 0.0;
-        cfg.grip_event_action_weight = 0.5;
-        let w = action_tick_weights(&ticks, &batch, 4, &cfg);
-        assert_eq!(w, vec![0., 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.]);
+        // (first-window weight, grip-event weight, its radius) → each tick's weight.
+        let cases: [(f32, f32, usize, [f32; 10]); 4] = [
+            // Grip events off (weight 1) whatever the radius: only the first window counts.
+            (5.0, 1.0, 3, [5., 5., 1., 1., 1., 1., 1., 1., 1., 1.]),
+            (5.0, 3.0, 1, [5., 5., 3., 3., 1., 1., 3., 3., 1., 1.]),
+            // Both apply at (0, 3) with a radius of 2: the larger weight counts.
+            (2.0, 3.0, 2, [2., 3., 3., 3., 3., 3., 3., 3., 3., 1.]),
+            // A weight below 1 lowers its ticks too.
+            (
+                0.0,
+                0.5,
+                2,
+                [0., 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 1.],
+            ),
+        ];
+        for (first, event, radius, want) in cases {
+            cfg.first_window_action_weight = first;
+            cfg.grip_event_action_weight = event;
+            cfg.grip_event_ticks = radius;
+            let w = action_tick_weights(&ticks, &batch, 4, &cfg);
+            assert_eq!(w, want, "first {first}, event {event} within {radius}");
+        }
         // action_losses divides by the weights' sum: a weighted mean per tick.
         let dev = Device::flex();
         let pred = tensor(vec![1.0, 0.0, 3.0, 0.0], [2, 2], &dev);
