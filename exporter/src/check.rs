@@ -316,20 +316,16 @@ impl EndToEnd {
     /// within twice the per-graph gate (the error compounds through the rings), agreement within
     /// the per-graph gate. The runtime's `tests/demo_bundle.rs` holds the demo bundle to these.
     pub fn int8_failures(&self, opts: &crate::ExportOptions) -> Vec<String> {
-        self.failures(
-            2.0 * opts.int8_max_abs_error,
-            opts.int8_min_gripper_agreement,
-        )
+        let (max_abs, min_agreement) = int8_bounds(opts);
+        self.failures(max_abs, min_agreement)
     }
 
     /// [`Self::failures_against_reference`] at the int8 end-to-end bounds of
     /// [`Self::int8_failures`]. The runtime's `tests/demo_bundle.rs` holds the demo int8 bundle to
     /// these against the fp32 one on the sim expert's episodes.
     pub fn int8_failures_against_reference(&self, opts: &crate::ExportOptions) -> Vec<String> {
-        self.failures_against_reference(
-            2.0 * opts.int8_max_abs_error,
-            opts.int8_min_gripper_agreement,
-        )
+        let (max_abs, min_agreement) = int8_bounds(opts);
+        self.failures_against_reference(max_abs, min_agreement)
     }
 
     /// Fraction of ticks whose gripper decision matches the golden's.
@@ -410,6 +406,15 @@ impl EndToEnd {
         }
         out
     }
+}
+
+/// The int8 end-to-end bounds `(max_abs, min_agreement)` of an export with `opts`: values within
+/// twice the per-graph gate (the error compounds through the rings), agreement the per-graph gate.
+fn int8_bounds(opts: &crate::ExportOptions) -> (f32, f32) {
+    (
+        2.0 * opts.int8_max_abs_error,
+        opts.int8_min_gripper_agreement,
+    )
 }
 
 impl std::fmt::Display for EndToEnd {
