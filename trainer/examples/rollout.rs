@@ -166,10 +166,11 @@ fn main() -> anyhow::Result<()> {
         got_near += usize::from(near);
         got_carried += usize::from(carried);
         got_success += ok;
-        if let (Some((_, d)), Some(_)) = (first_close, destination(env.world())) {
+        let dest = destination(env.world());
+        if let (Some((_, d)), Some(_)) = (first_close, dest) {
             first_closes[ok].push((d, grasped_by_first_close));
         }
-        if let (true, Some(region)) = (carried, destination(env.world())) {
+        if let (true, Some(region)) = (carried, dest) {
             match released {
                 None => {
                     held += 1;
@@ -259,7 +260,7 @@ fn main() -> anyhow::Result<()> {
         dynamind_sim::world::REACH_RADIUS_M
     );
     for (ok, name) in [(1, "succeeded"), (0, "failed")] {
-        let mut c = first_closes[ok].clone();
+        let c = &mut first_closes[ok];
         if c.is_empty() {
             continue;
         }
