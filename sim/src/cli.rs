@@ -64,6 +64,14 @@ enum Command {
         /// Detour length in ticks, `MIN,MAX` (drawn uniformly per episode).
         #[arg(long, value_delimiter = ',', default_values_t = [3, 12])]
         detour_ticks: Vec<usize>,
+        /// Recovery demonstrations of a missed grasp: the share of pick-and-place episodes
+        /// (0 to 1) whose first close is a fumbler's, aiming beside the block, before the expert
+        /// re-opens and grasps (the fumbler's ticks are marked `detour_ticks`). 0: none.
+        #[arg(long, default_value_t = 0.0)]
+        fumble_prob: f32,
+        /// How far beside the block the fumbler aims, `MIN,MAX` in mm (drawn uniformly).
+        #[arg(long, value_delimiter = ',', default_values_t = [45.0, 60.0])]
+        fumble_offset_mm: Vec<f32>,
     },
     /// Draw one recorded episode file as a PNG strip (`.png`) or a GIF animation (`.gif`).
     Render {
@@ -190,10 +198,14 @@ pub fn run() -> Result<ExitCode> {
             config,
             detour_prob,
             detour_ticks,
+            fumble_prob,
+            fumble_offset_mm,
         } => {
             let fams = families(&tasks)?;
             let detours = dataset::Detours::from_flags(detour_prob, &detour_ticks)
                 .map_err(|e| anyhow::anyhow!("--detour-prob/--detour-ticks: {e}"))?;
+            let fumbles = dataset::Fumbles::from_flags(fumble_prob, &fumble_offset_mm)
+                .map_err(|e| anyhow::anyhow!("--fumble-prob/--fumble-offset-mm: {e}"))?;
             for (name, v) in [("--height", height), ("--width", width)] {
                 if !(8..=256).contains(&v) {
                     bail!("{name} {v} is out of range; allowed: 8 to 256");
@@ -208,7 +220,7 @@ pub fn run() -> Result<ExitCode> {
                 other => bail!("--split {other:?}: allowed: train, held-out"),
             };
             let cfg = load_config(config.as_deref())?;
-            let index = dataset::record_with_detours(
+            let index = dataset::record_with_recovery(
                 &out,
                 &cfg,
                 &fams,
@@ -216,7 +228,7 @@ pub fn run() -> Result<ExitCode> {
                 seed,
                 Camera::new(height, width),
                 split,
-                detours,
+                dataset::Recovery { detours, fumbles },
             )
             .with_context(|| format!("recording into {}", out.display()))?;
             let ok = index.episodes.iter().filter(|e| e.success).count();

@@ -169,6 +169,97 @@ impl Detours {
     }
 }
 
+/// Recovery demonstrations of a missed grasp: with probability `prob` a pick-and-place episode
+/// starts with a fumbler ([`Expert::fumbler`]), the expert aiming `min_m..=max_m` (drawn
+/// uniformly, in a direction drawn uniformly) away from the block, so its first close misses.
+/// Once its gripper has closed on nothing, the expert takes over: it re-opens, goes back to the
+/// block and grasps it. The fumbler's ticks are marked like a decoy's
+/// ([`EpisodeInfo::detour_ticks`]): history for a trainer, never imitated; the re-opening is the
+/// expert's, and imitated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fumbles {
+    /// Probability that a pick-and-place episode starts with a fumble (0 to 1).
+    pub prob: f32,
+    /// Smallest aim offset (m). Above [`crate::world::GRASP_RADIUS_M`] plus the expert's own aim
+    /// jitter (±8 mm a side, 11.3 mm at most) and arrival tolerance (6 mm) every fumble misses.
+    pub min_m: f32,
+    /// Largest aim offset (m, ≥ `min_m`).
+    pub max_m: f32,
+}
+
+impl Fumbles {
+    /// No fumbles.
+    pub const NONE: Fumbles = Fumbles {
+        prob: 0.0,
+        min_m: 0.055,
+        max_m: 0.07,
+    };
+
+    /// From command-line values: a probability and `[MIN, MAX]` offsets in millimetres, checked.
+    pub fn from_flags(prob: f32, offset_mm: &[f32]) -> Result<Fumbles, String> {
+        let [min_mm, max_mm] = offset_mm[..] else {
+            return Err(format!(
+                "offset {offset_mm:?}: give two numbers, MIN,MAX (mm)"
+            ));
+        };
+        let f = Fumbles {
+            prob,
+            min_m: min_mm / 1000.0,
+            max_m: max_mm / 1000.0,
+        };
+        f.validate()?;
+        Ok(f)
+    }
+
+    /// Check the fields; the message names the bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.prob) {
+            return Err(format!("fumble probability {} is not in 0..1", self.prob));
+        }
+        if !(self.min_m > 0.0 && self.min_m <= self.max_m && self.max_m <= 0.2) {
+            return Err(format!(
+                "fumble offset {}..{} m: need 0 < min <= max <= 0.2",
+                self.min_m, self.max_m
+            ));
+        }
+        Ok(())
+    }
+
+    /// The fumbler's aim offset for the episode with seed `ep_seed` of `family` (`None`: no
+    /// fumble; always for families other than pick-and-place). Draws from its own stream, and
+    /// nothing at all when `prob` is 0, so recordings without fumbles are unchanged.
+    pub fn offset(&self, ep_seed: u64, family: TaskFamily) -> Option<[f32; 2]> {
+        let pick_place = matches!(family, TaskFamily::PickPlaceBin | TaskFamily::PickPlaceZone);
+        if self.prob <= 0.0 || !pick_place {
+            return None;
+        }
+        let mut r = Rng::new(derive_seed(ep_seed, 8));
+        if !r.chance(self.prob) {
+            return None;
+        }
+        let len = r.range_f32(self.min_m, self.max_m);
+        let angle = r.range_f32(0.0, std::f32::consts::TAU);
+        Some([len * angle.cos(), len * angle.sin()])
+    }
+}
+
+/// Which recovery demonstrations a recording holds; an episode gets at most one, a detour first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recovery {
+    /// Decoys before the expert.
+    pub detours: Detours,
+    /// Missed first grasps before the expert.
+    pub fumbles: Fumbles,
+}
+
+impl Recovery {
+    /// Plain expert demonstrations.
+    pub const NONE: Recovery = Recovery {
+        detours: Detours::NONE,
+        fumbles: Fumbles::NONE,
+    };
+}
+
 /// `index.json`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Index {
@@ -281,17 +372,53 @@ pub fn record_episode(
                 Expert::decoy(task, derive_seed(seed, 7), pick)
             });
             d.act_into(w, out);
+            true
         },
     )
 }
 
-/// What acts before the expert in [`record_led_episode`]: `(world, frame, action out)`.
-pub type Lead<'a> = dyn FnMut(&World, &[u8], &mut [f32]) + 'a;
+/// Run a fumbler ([`Fumbles`], aiming `offset` m away from the block) until its gripper has
+/// closed without holding the block (or holds it after all), then the expert from there on;
+/// record it. The fumbler acts for at most half the step budget.
+pub fn record_fumble_episode(
+    cfg: &DeviceConfig,
+    task: &Task,
+    phrasing: usize,
+    seed: u64,
+    camera: Camera,
+    offset: [f32; 2],
+) -> Episode {
+    // The fumbler has the expert's style (same seed): only where it closes differs.
+    let mut fumbler = Expert::fumbler(task, derive_seed(seed, 3), offset);
+    let mut closing = false;
+    record_led_episode(
+        cfg,
+        task,
+        phrasing,
+        seed,
+        camera,
+        crate::env::max_steps(task) / 2,
+        &mut |w, _, out| {
+            let shut = w.gripper_opening_mm() <= w.gripper_range_mm().0 + 0.5;
+            if closing && (shut || w.carried().is_some()) {
+                return false;
+            }
+            fumbler.act_into(w, out);
+            closing |= out[w.joint_count()] > 0.5;
+            true
+        },
+    )
+}
+
+/// What acts before the expert in [`record_led_episode`]: `(world, frame, action out)`, true
+/// when it wrote the tick's action, false to hand over (the expert acts this tick and after).
+pub type Lead<'a> = dyn FnMut(&World, &[u8], &mut [f32]) -> bool + 'a;
 
 /// Record one episode in which `lead(world, frame, action)` acts for the first `lead_ticks`
-/// ticks (a decoy, or a policy being corrected: DAgger with the expert as the labeller) and the
-/// expert from there on, continuing from the lead's last command. `frame` is the image just
-/// recorded for the tick. The episode's `detour_ticks` is the number of lead ticks it holds.
+/// ticks or until it hands over (a decoy, a fumbler, or a policy being corrected: DAgger with
+/// the expert as the labeller) and the expert from there on, continuing from the lead's last
+/// command. `frame` is the image just recorded for the tick. The episode's `detour_ticks` is the
+/// number of ticks the lead acted.
 pub fn record_led_episode(
     cfg: &DeviceConfig,
     task: &Task,
@@ -332,6 +459,7 @@ pub fn record_led_episode(
     };
     let mut frame = vec![0u8; camera.frame_len()];
     let mut action = vec![0.0f32; j + 1];
+    let mut led = 0;
     while ep.info.steps < max && !world.success() {
         camera.render(&world, &mut frame);
         ep.frames.extend_from_slice(&frame);
@@ -339,10 +467,10 @@ pub fn record_led_episode(
             .extend_from_slice(world.joint_positions());
         ep.gripper_opening_mm.push(world.gripper_opening_mm());
         let t = ep.info.steps;
-        if t < lead_ticks {
-            lead(&world, &frame, &mut action);
+        if led == t && t < lead_ticks && lead(&world, &frame, &mut action) {
+            led += 1;
         } else {
-            if t == lead_ticks && t > 0 {
+            if t == led && t > 0 {
                 expert.resume_from(&action[..j]);
             }
             expert.act_into(&world, &mut action);
@@ -357,7 +485,7 @@ pub fn record_led_episode(
     }
     ep.info.success = world.success();
     ep.info.subtasks_done = world.subtasks_done();
-    ep.info.detour_ticks = ep.info.detour_ticks.min(ep.info.steps);
+    ep.info.detour_ticks = led;
     ep
 }
 
@@ -390,7 +518,7 @@ pub fn record(
     camera: Camera,
     split: Split,
 ) -> Result<Index, DatasetError> {
-    record_with_detours(
+    record_with_recovery(
         dir,
         cfg,
         families,
@@ -398,13 +526,14 @@ pub fn record(
         seed,
         camera,
         split,
-        Detours::NONE,
+        Recovery::NONE,
     )
 }
 
-/// [`record`], some episodes starting with a detour ([`Detours`]).
+/// [`record`], some episodes starting with a detour ([`Detours`]) or a missed grasp
+/// ([`Fumbles`]).
 #[allow(clippy::too_many_arguments)]
-pub fn record_with_detours(
+pub fn record_with_recovery(
     dir: &Path,
     cfg: &DeviceConfig,
     families: &[TaskFamily],
@@ -412,19 +541,18 @@ pub fn record_with_detours(
     seed: u64,
     camera: Camera,
     split: Split,
-    detours: Detours,
+    recovery: Recovery,
 ) -> Result<Index, DatasetError> {
     let mut writer = Writer::create(dir, cfg.arm.joints.len(), camera)?;
     for i in 0..episodes {
         let (task, phrasing, ep_seed) = episode_plan(families, i, seed, split);
-        let ep = record_episode(
-            cfg,
-            &task,
-            phrasing,
-            ep_seed,
-            camera,
-            detours.ticks(ep_seed),
-        );
+        let detour = recovery.detours.ticks(ep_seed);
+        let ep = match recovery.fumbles.offset(ep_seed, task.family) {
+            Some(offset) if detour == 0 => {
+                record_fumble_episode(cfg, &task, phrasing, ep_seed, camera, offset)
+            }
+            _ => record_episode(cfg, &task, phrasing, ep_seed, camera, detour),
+        };
         writer.write(ep)?;
     }
     writer.finish()
@@ -861,8 +989,21 @@ mod tests {
             max_ticks: 8,
         };
         let a = record(plain.path(), &cfg, &fams, 9, 3, cam, Split::Train).unwrap();
-        let b =
-            record_with_detours(detour.path(), &cfg, &fams, 9, 3, cam, Split::Train, d).unwrap();
+        let recovery = Recovery {
+            detours: d,
+            ..Recovery::NONE
+        };
+        let b = record_with_recovery(
+            detour.path(),
+            &cfg,
+            &fams,
+            9,
+            3,
+            cam,
+            Split::Train,
+            recovery,
+        )
+        .unwrap();
         let text = std::fs::read_to_string(plain.path().join("index.json")).unwrap();
         assert!(
             !text.contains("detour_ticks"),
@@ -919,6 +1060,105 @@ mod tests {
         let e = Detours::from_flags(1.0, &[5]).unwrap_err();
         assert!(e.contains("[5]: give two numbers"), "{e}");
         assert!(Detours::from_flags(f32::NAN, &[5, 8]).is_err());
+    }
+
+    #[test]
+    fn fumble_episodes_close_beside_the_block_then_the_expert_reopens_and_grasps() {
+        let cfg = crate::default_config();
+        let (plain, fumbled) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let cam = Camera::new(16, 16);
+        let fams = [
+            TaskFamily::Reach,
+            TaskFamily::PickPlaceBin,
+            TaskFamily::PickPlaceZone,
+            TaskFamily::Push,
+        ];
+        let recovery = Recovery {
+            fumbles: Fumbles {
+                prob: 1.0,
+                ..Fumbles::NONE
+            },
+            ..Recovery::NONE
+        };
+        record(plain.path(), &cfg, &fams, 8, 3, cam, Split::Train).unwrap();
+        let b = record_with_recovery(
+            fumbled.path(),
+            &cfg,
+            &fams,
+            8,
+            3,
+            cam,
+            Split::Train,
+            recovery,
+        )
+        .unwrap();
+        let (pa, fu) = (
+            Dataset::open(plain.path()).unwrap(),
+            Dataset::open(fumbled.path()).unwrap(),
+        );
+        let shut_mm = cfg.arm.gripper.min_opening_mm + 0.5;
+        for (k, info) in b.episodes.iter().enumerate() {
+            let (first, ep) = (pa.load(k).unwrap(), fu.load(k).unwrap());
+            let n = info.detour_ticks;
+            if !info.family.starts_with("pick_place") {
+                assert_eq!(
+                    n, 0,
+                    "episode {k} ({}): only pick-and-place fumbles",
+                    info.family
+                );
+                assert_eq!(first.actions, ep.actions, "episode {k}: unchanged");
+                continue;
+            }
+            assert!(n > 0 && info.success, "episode {k}: {info:?}");
+            assert_eq!(first.frame(0), ep.frame(0), "episode {k}: same layout");
+            assert!(
+                (0..n).any(|t| ep.action(t)[3] == 1.0),
+                "episode {k}: the fumbler closes"
+            );
+            assert!(
+                ep.gripper_opening_mm[n] <= shut_mm,
+                "episode {k}: handed over shut on nothing ({} mm)",
+                ep.gripper_opening_mm[n]
+            );
+            assert_eq!(
+                ep.action(n)[3],
+                0.0,
+                "episode {k}: the expert re-opens first"
+            );
+            // Shut on nothing at the hand-over, a success at the end: the expert's own close
+            // grasped the block.
+            assert!(
+                (n..ep.steps()).any(|t| ep.action(t)[3] == 1.0),
+                "episode {k}: the expert closes again"
+            );
+            for (j, joint) in cfg.arm.joints.iter().enumerate() {
+                let jump = (ep.action(n)[j] - ep.action(n - 1)[j]).abs();
+                assert!(
+                    jump <= joint.max_step_rad,
+                    "episode {k} joint {j}: jump {jump}"
+                );
+            }
+        }
+        for s in 0..50 {
+            assert_eq!(Fumbles::NONE.offset(s, TaskFamily::PickPlaceBin), None);
+            let o = recovery
+                .fumbles
+                .offset(s, TaskFamily::PickPlaceZone)
+                .unwrap();
+            let len = (o[0] * o[0] + o[1] * o[1]).sqrt();
+            assert!((0.055 - 1e-6..=0.07 + 1e-6).contains(&len), "{len}");
+            assert_eq!(recovery.fumbles.offset(s, TaskFamily::Push), None);
+        }
+        assert_eq!(
+            Fumbles::from_flags(1.0, &[55.0, 70.0]),
+            Ok(recovery.fumbles)
+        );
+        let e = Fumbles::from_flags(1.0, &[70.0, 55.0]).unwrap_err();
+        assert!(e.contains("0.07..0.055"), "{e}");
+        let e = Fumbles::from_flags(2.0, &[55.0, 70.0]).unwrap_err();
+        assert!(e.contains("probability 2"), "{e}");
+        let e = Fumbles::from_flags(1.0, &[55.0]).unwrap_err();
+        assert!(e.contains("[55.0]: give two numbers"), "{e}");
     }
 
     #[test]

@@ -54,6 +54,8 @@ pub struct Expert {
     /// `Some(block)`: a decoy that heads for this block (an index into [`World::blocks`]) with
     /// the gripper open, whatever the task says ([`Expert::decoy`]).
     decoy: Option<usize>,
+    /// Added to every aim ([`Expert::fumbler`]): 0 for the expert.
+    aim_offset: [f32; 2],
     last: Vec<f32>,
     current: Vec<f32>,
     scratch: Vec<f32>,
@@ -80,6 +82,7 @@ impl Expert {
             subtask: usize::MAX,
             phase: Phase::Start,
             decoy: None,
+            aim_offset: [0.0; 2],
             last: Vec::new(),
             current: Vec::new(),
             scratch: Vec::new(),
@@ -91,6 +94,16 @@ impl Expert {
     pub fn decoy(task: &Task, seed: u64, block: usize) -> Expert {
         Expert {
             decoy: Some(block),
+            ..Expert::new(task, seed)
+        }
+    }
+
+    /// A fumbler for recovery demonstrations: the expert, but aiming `offset` (m, table
+    /// coordinates) away from each block it goes for, so a pick-and-place closes where it cannot
+    /// grasp (beyond [`crate::world::GRASP_RADIUS_M`]) as a policy that misjudges the block does.
+    pub fn fumbler(task: &Task, seed: u64, offset: [f32; 2]) -> Expert {
+        Expert {
+            aim_offset: offset,
             ..Expert::new(task, seed)
         }
     }
@@ -128,8 +141,8 @@ impl Expert {
             self.subtask = k;
             self.phase = Phase::Start;
             self.aim = [
-                self.rng.range_f32(-0.008, 0.008),
-                self.rng.range_f32(-0.008, 0.008),
+                self.aim_offset[0] + self.rng.range_f32(-0.008, 0.008),
+                self.aim_offset[1] + self.rng.range_f32(-0.008, 0.008),
             ];
         }
         let (goal, close, mv) = self.plan(world, k);

@@ -223,6 +223,7 @@ pub fn record_dagger(
                     Stepper::new(model, spec, &q, &start, device, ep_seed)
                 });
                 out.copy_from_slice(&st.step(img, w.joint_positions())[0].command);
+                true
             },
         );
         if let Some(t) = ep.actions.iter().position(|v| !v.is_finite()) {
