@@ -4,8 +4,9 @@
 //! [frame=B2] [reason=B2] [act=B2]` (an override takes that role's graph from bundle B2, e.g. an
 //! fp32 graph inside an int8 bundle, to see which graph the error comes from).
 //! Per-graph gates see golden inputs; this shows how int8 error compounds through the rings.
-//! `… --example end_to_end -- --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT` does the same on
-//! recorded demonstrations with another bundle's actions (fp32) in place of the golden.
+//! `… --example end_to_end -- --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT [overrides]` does
+//! the same on recorded demonstrations with another bundle's actions (fp32) in place of the
+//! golden, held to the bounds the runtime's test holds the demo int8 bundle to against fp32.
 
 use anyhow::{Context, bail};
 use dynamind_exporter::check;
@@ -31,23 +32,7 @@ fn main() -> anyhow::Result<()> {
     let m = Manifest::read(bundle)?;
     let spec = m.spec.clone();
     let mut plans = plans_of(bundle, &m)?;
-    for o in &args[2..] {
-        let (role, dir) = o.split_once('=').context("override: ROLE=BUNDLE_DIR")?;
-        let role = match role {
-            "frame" => GraphRole::Frame,
-            "reason" => GraphRole::Reason,
-            "act" => GraphRole::Act,
-            _ => bail!("override {o}: the role is frame, reason or act"),
-        };
-        let other = Manifest::read(Path::new(dir))?;
-        let g = other
-            .graphs
-            .iter()
-            .find(|g| g.role == role)
-            .with_context(|| format!("{dir} has no {role:?} graph"))?;
-        plans.insert(role, load(Path::new(dir), g)?);
-        println!("{role:?} graph from {dir} ({:?})", other.precision);
-    }
+    apply_overrides(&mut plans, &args[2..])?;
     let bytes = std::fs::read(run.join("golden.safetensors"))?;
     let st = SafeTensors::deserialize(&bytes)?;
     let (_, meta) = SafeTensors::read_metadata(&bytes)?;
@@ -143,17 +128,45 @@ fn plans_of(dir: &Path, m: &Manifest) -> anyhow::Result<HashMap<GraphRole, check
         .collect()
 }
 
+/// `ROLE=BUNDLE_DIR` arguments: that role's graph taken from another bundle.
+fn apply_overrides(
+    plans: &mut HashMap<GraphRole, check::Plan>,
+    overrides: &[String],
+) -> anyhow::Result<()> {
+    for o in overrides {
+        let (role, dir) = o.split_once('=').context("override: ROLE=BUNDLE_DIR")?;
+        let role = match role {
+            "frame" => GraphRole::Frame,
+            "reason" => GraphRole::Reason,
+            "act" => GraphRole::Act,
+            _ => bail!("override {o}: the role is frame, reason or act"),
+        };
+        let other = Manifest::read(Path::new(dir))?;
+        let g = other
+            .graphs
+            .iter()
+            .find(|g| g.role == role)
+            .with_context(|| format!("{dir} has no {role:?} graph"))?;
+        plans.insert(role, load(Path::new(dir), g)?);
+        println!("{role:?} graph from {dir} ({:?})", other.precision);
+    }
+    Ok(())
+}
+
 /// `--against REF BUNDLE DATA FIRST COUNT`: the data set's episodes `FIRST..FIRST + COUNT`
 /// (frames and instruction of each recorded demonstration) through both bundles, REF's actions
 /// standing in for the golden (an fp32 bundle, within 1e-4 of the trainer's golden per tick):
 /// the end-to-end measure on more episodes and switches than the golden holds.
 fn against(args: &[String]) -> anyhow::Result<()> {
-    let [r, b, data, first, count] = args else {
-        bail!("usage: end_to_end --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT");
+    let [r, b, data, first, count, overrides @ ..] = args else {
+        bail!(
+            "usage: end_to_end --against REF_BUNDLE BUNDLE DATA_DIR FIRST COUNT [frame=DIR] [reason=DIR] [act=DIR]"
+        );
     };
     let (rm, m) = (Manifest::read(Path::new(r))?, Manifest::read(Path::new(b))?);
     anyhow::ensure!(rm.spec == m.spec, "{r} and {b} hold different specs");
-    let (ref_plans, plans) = (plans_of(Path::new(r), &rm)?, plans_of(Path::new(b), &m)?);
+    let (ref_plans, mut plans) = (plans_of(Path::new(r), &rm)?, plans_of(Path::new(b), &m)?);
+    apply_overrides(&mut plans, overrides)?;
     let spec = m.spec.clone();
     let (d, a) = (usize::from(spec.embed_dim), spec.action_dim());
     let (first, count): (usize, usize) = (first.parse()?, count.parse()?);
@@ -204,7 +217,9 @@ fn against(args: &[String]) -> anyhow::Result<()> {
         "{:?} bundle against {r} on {data} episodes {first}..: {e2e}",
         m.precision
     );
-    for f in e2e.int8_failures(&dynamind_exporter::ExportOptions::default()) {
+    // The runtime's test against the fp32 bundle: a switch more or fewer passes where the
+    // reference itself is undecided.
+    for f in e2e.int8_failures_against_reference(&dynamind_exporter::ExportOptions::default()) {
         println!("outside the runtime's int8 bounds: {f}");
     }
     Ok(())
