@@ -399,8 +399,7 @@ pub fn record_fumble_episode(
         camera,
         crate::env::max_steps(task) / 2,
         &mut |w, _, out| {
-            let shut = w.gripper_opening_mm() <= w.gripper_range_mm().0 + 0.5;
-            if closing && (shut || w.carried().is_some()) {
+            if closing && (w.gripper_shut() || w.carried().is_some()) {
                 return false;
             }
             fumbler.act_into(w, out);

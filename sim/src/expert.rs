@@ -206,7 +206,7 @@ impl Expert {
         let block = world.blocks()[bi].pos;
         let ee = world.end_effector();
         let open_enough = world.gripper_opening_mm() >= world.grip_width_mm() + 5.0;
-        let closed = world.gripper_opening_mm() <= world.gripper_range_mm().0 + 0.5;
+        let closed = world.gripper_shut();
         let aimed = [block[0] + self.aim[0], block[1] + self.aim[1]];
         let hold = (ee, false, Move::Hold);
         if self.pause > 0 {

@@ -572,6 +572,12 @@ impl World {
         self.gripper_range_mm
     }
 
+    /// Whether the gripper is shut: within 0.5 mm of its smallest opening, which it reaches only
+    /// holding nothing.
+    pub fn gripper_shut(&self) -> bool {
+        self.gripper_mm <= self.gripper_range_mm.0 + 0.5
+    }
+
     /// The block being carried, if any.
     pub fn carried(&self) -> Option<usize> {
         self.carried
