@@ -2,8 +2,8 @@
 # Reproduce runs/demo: record the demonstration data set with the sim, train the default recipe
 # (`TrainConfig::recipe`: FiLM keypoint encoder, 1800 encoder pre-training steps at lr 0.004 with
 # the frame read-outs, the destination one included, then the encoder frozen and 20 000 policy
-# steps at a peak lr of 0.002 on 64-frame segments)
-# on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
+# steps at a peak lr of 0.002 on 64-frame segments, the action history dropped on a fifth of the
+# trained ticks) on it, and evaluate it closed loop. Same seeds → the same data set bytes and the same training
 # run (burn flex backend, seeded init and sampling): compare RUN_DIR's model.safetensors with
 # runs/demo's (sha256sum). (Checked 2026-12-18 on the previous runs/demo, e49, through
 # pre-training step 700, whose loss log matched to every printed digit; the whole run was not
@@ -22,11 +22,11 @@
 # machine (release build; measured in parts: pre-training 880 s alone, the frozen encoder's
 # embedding table 117-168 s, 20 000 policy steps 2031-2655 s beside another training, at about
 # 3000 frames/s alone ≈ 1700 s; with 64-frame segments since session 27 a step costs the same:
-# 2075 s beside another training, 3214 s beside release builds). runs/demo (since session 27) is
-# such a run (trainer run seg64-s0, `runs/compare-seg64/dynamind-s0`; trained in session 25 and
-# again in session 26, the loss log and all four eval files byte for byte the same) whose
-# pre-training was loaded from runs/lab/plr4-s0, the same configuration and seed pre-trained in
-# session 20 (`fit --pretrained-from`; its key matched).
+# 2075 s beside another training, 3214 s beside release builds). runs/demo (since session 30,
+# 2026-12-24) is such a run (trainer run ad02-s0, `runs/compare-drop02/dynamind-s0`: 2467 s beside
+# another training) whose pre-training was loaded from runs/lab/plr4-s0, the same configuration
+# and seed pre-trained in session 20 (`fit --pretrained-from`; its key matched). Sessions 27-29's
+# runs/demo was the same recipe with action dropout 0.5 (`runs/compare-seg64/dynamind-s0`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-data/big3200}

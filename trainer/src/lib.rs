@@ -20,7 +20,8 @@
 //! - **Action history** (not in the paper): behaviour cloning with past actions as input learns to
 //!   extrapolate them and ignore the camera ("copycat"); our first demo model did exactly that and
 //!   failed closed loop. Training therefore zeroes a tick's whole action history with probability
-//!   `action_dropout` (0.5) and adds `action_noise_rad` (0.1 rad) Gaussian noise otherwise.
+//!   `action_dropout` (0.5 in [`TrainConfig::new`], 0.2 in the recipe since 2026-12-24) and adds
+//!   `action_noise_rad` (0.1 rad) Gaussian noise otherwise.
 //! - **Eq. 2's denominator** is `max(Σ w_t, FUSION_EPS)` (the runtime's too), so a window whose
 //!   scores all underflow fuses to `h = 0`, not NaN. That guard is also a way out for training:
 //!   below it `h_n` shrinks with the scores, and the dynamics MSE (its targets are the `h_n`) and

@@ -267,7 +267,9 @@ impl TrainConfig {
     /// 2026-12-22), and segments as long as the dynamics ring, `window · max_windows` = 64
     /// frames (`runs/compare-seg64`; 32 before 2026-12-23), so a segment from an episode's start
     /// trains every tick before the ring wraps with the whole history inference reasons over
-    /// there. `recipe(RECIPE_STEPS, 0)` is `runs/demo`'s configuration.
+    /// there, and the action history dropped for a fifth of the trained ticks
+    /// (`runs/compare-drop02`; half before 2026-12-24). `recipe(RECIPE_STEPS, 0)` is
+    /// `runs/demo`'s configuration.
     pub fn recipe(steps: usize, seed: u64) -> Self {
         let mut c = Self::new(ModelSpec::demo(), steps, seed);
         c.loss_weights.target_aux = 1.0;
@@ -283,6 +285,7 @@ impl TrainConfig {
         c.first_window_action_weight = 10.0;
         c.lr = 2e-3;
         c.segment_frames = usize::from(c.spec.window) * usize::from(c.spec.max_windows);
+        c.action_dropout = 0.2;
         c
     }
 
