@@ -129,9 +129,7 @@ impl Detours {
 
     /// From command-line values: a probability and `[MIN, MAX]` ticks, checked.
     pub fn from_flags(prob: f32, ticks: &[usize]) -> Result<Detours, String> {
-        let [min_ticks, max_ticks] = ticks[..] else {
-            return Err(format!("ticks {ticks:?}: give two numbers, MIN,MAX"));
-        };
+        let (min_ticks, max_ticks) = min_max(ticks, "ticks", "")?;
         let d = Detours {
             prob,
             min_ticks,
@@ -143,9 +141,7 @@ impl Detours {
 
     /// Check the fields; the message names the bad one.
     pub fn validate(&self) -> Result<(), String> {
-        if !(0.0..=1.0).contains(&self.prob) {
-            return Err(format!("detour probability {} is not in 0..1", self.prob));
-        }
+        check_prob(self.prob, "detour")?;
         if self.min_ticks == 0 || self.max_ticks < self.min_ticks {
             return Err(format!(
                 "detour ticks {}..{}: need 1 <= min <= max",
@@ -158,15 +154,44 @@ impl Detours {
     /// The detour length of the episode with seed `ep_seed` (0: none). Draws from its own
     /// stream, and nothing at all when `prob` is 0, so recordings without detours are unchanged.
     pub fn ticks(&self, ep_seed: u64) -> usize {
-        if self.prob <= 0.0 {
+        let Some(mut r) = happens(self.prob, ep_seed, 5) else {
             return 0;
-        }
-        let mut r = Rng::new(derive_seed(ep_seed, 5));
-        if !r.chance(self.prob) {
-            return 0;
-        }
+        };
         self.min_ticks + r.below(self.max_ticks - self.min_ticks + 1)
     }
+}
+
+/// `[MIN, MAX]` from a command-line list of `what` (in `unit`), or an error naming it.
+fn min_max<T: Copy + std::fmt::Debug>(
+    values: &[T],
+    what: &str,
+    unit: &str,
+) -> Result<(T, T), String> {
+    match values {
+        &[min, max] => Ok((min, max)),
+        _ => Err(format!(
+            "{what} {values:?}: give two numbers, MIN,MAX{unit}"
+        )),
+    }
+}
+
+/// A probability in 0..1 (NaN is not), or an error naming `what` it is of.
+fn check_prob(prob: f32, what: &str) -> Result<(), String> {
+    if !(0.0..=1.0).contains(&prob) {
+        return Err(format!("{what} probability {prob} is not in 0..1"));
+    }
+    Ok(())
+}
+
+/// Whether an event of probability `prob` happens to the episode with seed `ep_seed`, drawn from
+/// the episode's stream `stream`; if it does, that stream for the event's own draws. Nothing is
+/// drawn when `prob` is 0, so recordings without the event are unchanged.
+fn happens(prob: f32, ep_seed: u64, stream: u64) -> Option<Rng> {
+    if prob <= 0.0 {
+        return None;
+    }
+    let mut r = Rng::new(derive_seed(ep_seed, stream));
+    r.chance(prob).then_some(r)
 }
 
 /// Recovery demonstrations of a missed grasp: with probability `prob` a pick-and-place episode
@@ -197,11 +222,7 @@ impl Fumbles {
 
     /// From command-line values: a probability and `[MIN, MAX]` offsets in millimetres, checked.
     pub fn from_flags(prob: f32, offset_mm: &[f32]) -> Result<Fumbles, String> {
-        let [min_mm, max_mm] = offset_mm[..] else {
-            return Err(format!(
-                "offset {offset_mm:?}: give two numbers, MIN,MAX (mm)"
-            ));
-        };
+        let (min_mm, max_mm) = min_max(offset_mm, "offset", " (mm)")?;
         let f = Fumbles {
             prob,
             min_m: min_mm / 1000.0,
@@ -213,9 +234,7 @@ impl Fumbles {
 
     /// Check the fields; the message names the bad one.
     pub fn validate(&self) -> Result<(), String> {
-        if !(0.0..=1.0).contains(&self.prob) {
-            return Err(format!("fumble probability {} is not in 0..1", self.prob));
-        }
+        check_prob(self.prob, "fumble")?;
         if !(self.min_m > 0.0 && self.min_m <= self.max_m && self.max_m <= 0.2) {
             return Err(format!(
                 "fumble offset {}..{} m: need 0 < min <= max <= 0.2",
@@ -230,13 +249,10 @@ impl Fumbles {
     /// nothing at all when `prob` is 0, so recordings without fumbles are unchanged.
     pub fn offset(&self, ep_seed: u64, family: TaskFamily) -> Option<[f32; 2]> {
         let pick_place = matches!(family, TaskFamily::PickPlaceBin | TaskFamily::PickPlaceZone);
-        if self.prob <= 0.0 || !pick_place {
+        if !pick_place {
             return None;
         }
-        let mut r = Rng::new(derive_seed(ep_seed, 8));
-        if !r.chance(self.prob) {
-            return None;
-        }
+        let mut r = happens(self.prob, ep_seed, 8)?;
         let len = r.range_f32(self.min_m, self.max_m);
         let angle = r.range_f32(0.0, std::f32::consts::TAU);
         Some([len * angle.cos(), len * angle.sin()])
