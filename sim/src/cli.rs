@@ -70,7 +70,7 @@ enum Command {
         #[arg(long, default_value_t = 0.0)]
         fumble_prob: f32,
         /// How far beside the block the fumbler aims, `MIN,MAX` in mm (drawn uniformly).
-        #[arg(long, value_delimiter = ',', default_values_t = [45.0, 60.0])]
+        #[arg(long, value_delimiter = ',', default_values_t = dataset::Fumbles::DEFAULT_OFFSET_MM)]
         fumble_offset_mm: Vec<f32>,
     },
     /// Draw one recorded episode file as a PNG strip (`.png`) or a GIF animation (`.gif`).

@@ -213,11 +213,14 @@ pub struct Fumbles {
 }
 
 impl Fumbles {
+    /// The default aim offsets, `[MIN, MAX]` in mm (`record --fumble-offset-mm`).
+    pub const DEFAULT_OFFSET_MM: [f32; 2] = [55.0, 70.0];
+
     /// No fumbles.
     pub const NONE: Fumbles = Fumbles {
         prob: 0.0,
-        min_m: 0.055,
-        max_m: 0.07,
+        min_m: Self::DEFAULT_OFFSET_MM[0] / 1000.0,
+        max_m: Self::DEFAULT_OFFSET_MM[1] / 1000.0,
     };
 
     /// From command-line values: a probability and `[MIN, MAX]` offsets in millimetres, checked.
@@ -1165,7 +1168,7 @@ mod tests {
             assert_eq!(recovery.fumbles.offset(s, TaskFamily::Push), None);
         }
         assert_eq!(
-            Fumbles::from_flags(1.0, &[55.0, 70.0]),
+            Fumbles::from_flags(1.0, &Fumbles::DEFAULT_OFFSET_MM),
             Ok(recovery.fumbles)
         );
         let e = Fumbles::from_flags(1.0, &[70.0, 55.0]).unwrap_err();
