@@ -214,7 +214,7 @@ pub struct Fumbles {
 
 impl Fumbles {
     /// The default aim offsets, `[MIN, MAX]` in mm (`record --fumble-offset-mm`).
-    pub const DEFAULT_OFFSET_MM: [f32; 2] = [55.0, 70.0];
+    pub const DEFAULT_OFFSET_MM: [f32; 2] = [60.0, 75.0];
 
     /// No fumbles.
     pub const NONE: Fumbles = Fumbles {
@@ -1164,7 +1164,7 @@ mod tests {
                 .offset(s, TaskFamily::PickPlaceZone)
                 .unwrap();
             let len = (o[0] * o[0] + o[1] * o[1]).sqrt();
-            assert!((0.055 - 1e-6..=0.07 + 1e-6).contains(&len), "{len}");
+            assert!((0.06 - 1e-6..=0.075 + 1e-6).contains(&len), "{len}");
             assert_eq!(recovery.fumbles.offset(s, TaskFamily::Push), None);
         }
         assert_eq!(
@@ -1173,6 +1173,7 @@ mod tests {
         );
         let e = Fumbles::from_flags(1.0, &[70.0, 55.0]).unwrap_err();
         assert!(e.contains("0.07..0.055"), "{e}");
+        assert!(Fumbles::from_flags(1.0, &[0.0, 55.0]).is_err());
         let e = Fumbles::from_flags(2.0, &[55.0, 70.0]).unwrap_err();
         assert!(e.contains("probability 2"), "{e}");
         let e = Fumbles::from_flags(1.0, &[55.0]).unwrap_err();
