@@ -991,11 +991,46 @@ mod tests {
         ));
     }
 
+    /// `episodes` of `families` (seed 3, 16×16 frames) recorded plain and with `recovery`:
+    /// `(plain dir, its index, recovery dir, its index)`.
+    fn recorded_plain_and_with(
+        families: &[TaskFamily],
+        episodes: usize,
+        recovery: Recovery,
+    ) -> (tempfile::TempDir, Index, tempfile::TempDir, Index) {
+        let cfg = crate::default_config();
+        let (plain, led) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let cam = Camera::new(16, 16);
+        let a = record(plain.path(), &cfg, families, episodes, 3, cam, Split::Train).unwrap();
+        let b = record_with_recovery(
+            led.path(),
+            &cfg,
+            families,
+            episodes,
+            3,
+            cam,
+            Split::Train,
+            recovery,
+        )
+        .unwrap();
+        (plain, a, led, b)
+    }
+
+    /// The expert's first tick `n` continues from the lead's last command: no joint jumps more
+    /// than its max step.
+    fn assert_smooth_hand_over(cfg: &DeviceConfig, ep: &Episode, n: usize, k: usize) {
+        for (j, joint) in cfg.arm.joints.iter().enumerate() {
+            let jump = (ep.action(n)[j] - ep.action(n - 1)[j]).abs();
+            assert!(
+                jump <= joint.max_step_rad,
+                "episode {k} joint {j}: jump {jump}"
+            );
+        }
+    }
+
     #[test]
     fn detour_episodes_start_off_course_then_the_expert_recovers() {
         let cfg = crate::default_config();
-        let (plain, detour) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-        let cam = Camera::new(16, 16);
         let fams = [
             TaskFamily::Reach,
             TaskFamily::PickPlaceBin,
@@ -1006,22 +1041,11 @@ mod tests {
             min_ticks: 5,
             max_ticks: 8,
         };
-        let a = record(plain.path(), &cfg, &fams, 9, 3, cam, Split::Train).unwrap();
         let recovery = Recovery {
             detours: d,
             ..Recovery::NONE
         };
-        let b = record_with_recovery(
-            detour.path(),
-            &cfg,
-            &fams,
-            9,
-            3,
-            cam,
-            Split::Train,
-            recovery,
-        )
-        .unwrap();
+        let (plain, a, detour, b) = recorded_plain_and_with(&fams, 9, recovery);
         let text = std::fs::read_to_string(plain.path().join("index.json")).unwrap();
         assert!(
             !text.contains("detour_ticks"),
@@ -1050,14 +1074,7 @@ mod tests {
                 &ep.actions[..4 * n],
                 "the decoy moves elsewhere"
             );
-            // The hand-over continues from the decoy's last command: no jump.
-            for (j, joint) in cfg.arm.joints.iter().enumerate() {
-                let jump = (ep.action(n)[j] - ep.action(n - 1)[j]).abs();
-                assert!(
-                    jump <= joint.max_step_rad,
-                    "episode {k} joint {j}: jump {jump}"
-                );
-            }
+            assert_smooth_hand_over(&cfg, &ep, n, k);
         }
         let mut half = 0;
         let p = Detours { prob: 0.5, ..d };
@@ -1083,8 +1100,6 @@ mod tests {
     #[test]
     fn fumble_episodes_close_beside_the_block_then_the_expert_reopens_and_grasps() {
         let cfg = crate::default_config();
-        let (plain, fumbled) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-        let cam = Camera::new(16, 16);
         let fams = [
             TaskFamily::Reach,
             TaskFamily::PickPlaceBin,
@@ -1098,18 +1113,7 @@ mod tests {
             },
             ..Recovery::NONE
         };
-        record(plain.path(), &cfg, &fams, 8, 3, cam, Split::Train).unwrap();
-        let b = record_with_recovery(
-            fumbled.path(),
-            &cfg,
-            &fams,
-            8,
-            3,
-            cam,
-            Split::Train,
-            recovery,
-        )
-        .unwrap();
+        let (plain, _, fumbled, b) = recorded_plain_and_with(&fams, 8, recovery);
         let (pa, fu) = (
             Dataset::open(plain.path()).unwrap(),
             Dataset::open(fumbled.path()).unwrap(),
@@ -1149,13 +1153,7 @@ mod tests {
                 (n..ep.steps()).any(|t| ep.action(t)[3] == 1.0),
                 "episode {k}: the expert closes again"
             );
-            for (j, joint) in cfg.arm.joints.iter().enumerate() {
-                let jump = (ep.action(n)[j] - ep.action(n - 1)[j]).abs();
-                assert!(
-                    jump <= joint.max_step_rad,
-                    "episode {k} joint {j}: jump {jump}"
-                );
-            }
+            assert_smooth_hand_over(&cfg, &ep, n, k);
         }
         for s in 0..50 {
             assert_eq!(Fumbles::NONE.offset(s, TaskFamily::PickPlaceBin), None);
