@@ -422,7 +422,7 @@ pub fn record_fumble_episode(
                 return false;
             }
             fumbler.act_into(w, out);
-            closing |= out[w.joint_count()] > 0.5;
+            closing |= crate::gripper_closes(out[w.joint_count()]);
             true
         },
     )
@@ -495,7 +495,7 @@ pub fn record_led_episode(
         }
         ep.actions.extend_from_slice(&action);
         world.set_joint_targets(&action[..j]);
-        world.set_gripper_closed(action[j] > 0.5);
+        world.set_gripper_closed(crate::gripper_closes(action[j]));
         world.step(dt_s);
         ep.subtask_done
             .extend(world.subtask_flags().iter().map(|&d| u8::from(d)));

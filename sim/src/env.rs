@@ -112,7 +112,8 @@ impl Env {
         }
         self.world.set_joint_targets(&action[..n]);
         if action[n].is_finite() {
-            self.world.set_gripper_closed(action[n] > 0.5);
+            self.world
+                .set_gripper_closed(crate::gripper_closes(action[n]));
         }
         self.world.step(self.dt_s);
         self.steps += 1;

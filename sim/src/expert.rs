@@ -384,7 +384,7 @@ pub fn evaluate(cfg: &DeviceConfig, family: TaskFamily, episodes: usize, seed: u
         while t < max && !world.success() {
             expert.act_into(&world, &mut action);
             world.set_joint_targets(&action[..j]);
-            world.set_gripper_closed(action[j] > 0.5);
+            world.set_gripper_closed(crate::gripper_closes(action[j]));
             world.step(dt_s);
             t += 1;
         }
@@ -432,7 +432,7 @@ mod tests {
             while !w.success() && trace.len() < 200 {
                 let a = x.act(&w);
                 w.set_joint_targets(&a[..3]);
-                w.set_gripper_closed(a[3] > 0.5);
+                w.set_gripper_closed(crate::gripper_closes(a[3]));
                 w.step(0.05);
                 trace.push(a);
             }
@@ -462,7 +462,7 @@ mod tests {
             }
             prev = a[..3].to_vec();
             w.set_joint_targets(&a[..3]);
-            w.set_gripper_closed(a[3] > 0.5);
+            w.set_gripper_closed(crate::gripper_closes(a[3]));
             w.step(0.05);
         }
     }
@@ -518,7 +518,7 @@ mod tests {
                     }
                     let a = x.act(&w);
                     w.set_joint_targets(&a[..3]);
-                    w.set_gripper_closed(a[3] > 0.5);
+                    w.set_gripper_closed(crate::gripper_closes(a[3]));
                     w.step(0.05);
                 }
                 ok += usize::from(w.success());

@@ -860,7 +860,7 @@ mod tests {
                     repr,
                 });
             }
-            let mm = if a[3] > 0.5 {
+            let mm = if crate::gripper_closes(a[3]) {
                 g.min_opening_mm
             } else {
                 g.max_opening_mm

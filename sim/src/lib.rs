@@ -56,6 +56,12 @@ pub fn default_config() -> DeviceConfig {
     .expect("the bundled example config is valid")
 }
 
+/// Whether an action's gripper value commands a close: actions carry 1.0 for close and 0.0 for
+/// open (the expert writes exactly these), and anything above the middle counts as close.
+pub fn gripper_closes(command: f32) -> bool {
+    command > 0.5
+}
+
 /// The action vector length for a configuration: joints + gripper.
 pub fn action_dim(cfg: &DeviceConfig) -> usize {
     cfg.arm.joints.len() + 1

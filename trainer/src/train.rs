@@ -686,7 +686,7 @@ pub fn action_tick_weights(
 ) -> Vec<f32> {
     let (t, a, r) = (batch.t, cfg.spec.action_dim(), cfg.grip_event_ticks);
     // Demonstrated gripper commands are 1.0 (close) or 0.0 (open).
-    let closes = |i: usize| batch.targets[i * a + a - 1] > 0.5;
+    let closes = |i: usize| dynamind_sim::gripper_closes(batch.targets[i * a + a - 1]);
     let switch_at = |bi: usize, s: usize| {
         let i = bi * t + s;
         s > 0 && batch.valid[i] && batch.valid[i - 1] && closes(i) != closes(i - 1)
