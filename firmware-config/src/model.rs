@@ -264,6 +264,8 @@ impl ModelSpec {
     /// [2, 2, 1], conditioned on the instruction (FiLM after every conv) and read out as
     /// keypoints (spatial softmax). This is the spec of the trainer's default recipe, the one its
     /// README's results table measures best (FiLM is what lets the encoder find the named block).
+    /// `C = 4` with `K = 16` is the interval sweep's best of C ∈ {2, 4, 8, 16} at the same 64
+    /// frames (`runs/compare-interval`).
     pub fn demo() -> Self {
         let mut conv_channels = heapless::Vec::new();
         let mut conv_strides = heapless::Vec::new();
