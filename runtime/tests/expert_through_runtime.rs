@@ -22,7 +22,11 @@ impl Policy for ExpertPolicy<'_> {
         self.expert.act_into(&self.world.borrow(), &mut self.out);
         // The expert says 1.0 / 0.0 for the gripper; the runtime takes a logit (> 0 = close).
         let g = self.out.len() - 1;
-        self.out[g] = if self.out[g] > 0.5 { 1.0 } else { -1.0 };
+        self.out[g] = if dynamind_sim::gripper_closes(self.out[g]) {
+            1.0
+        } else {
+            -1.0
+        };
         Ok(&self.out)
     }
 }

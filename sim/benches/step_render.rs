@@ -29,7 +29,7 @@ fn bench(c: &mut Criterion) {
                 }
                 expert.act_into(&world, &mut action);
                 world.set_joint_targets(&action[..3]);
-                world.set_gripper_closed(action[3] > 0.5);
+                world.set_gripper_closed(dynamind_sim::gripper_closes(action[3]));
                 world.step(0.05);
                 cam.render(&world, &mut frame);
                 black_box(&frame);

@@ -66,7 +66,7 @@ fn a_tick_of_expert_world_camera_and_firmware_allocates_nothing() {
     let mut tick = |t: u64, world: &mut World, fw_world: &mut World| {
         expert.act_into(world, &mut action);
         world.set_joint_targets(&action[..3]);
-        world.set_gripper_closed(action[3] > 0.5);
+        world.set_gripper_closed(dynamind_sim::gripper_closes(action[3]));
         world.step(0.05);
         cam.render(world, &mut frame);
         let mut buf = [0u8; MAX_PAYLOAD];
