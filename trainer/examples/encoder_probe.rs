@@ -58,6 +58,7 @@ fn main() -> anyhow::Result<()> {
         joints_aux: 0.0,
         frame_target_aux: 0.0,
         frame_dest_aux: 0.0,
+        frame_gripper_aux: 0.0,
         score_guard: 0.0,
     };
     let mut net = TrainNet {

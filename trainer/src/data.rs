@@ -35,6 +35,21 @@ pub fn centroid(frame: &[u8], h: usize, w: usize, rgb: [u8; 3]) -> Option<[f32; 
     })
 }
 
+/// The gripper centre's image position `[x, y]` (−1..1, [`centroid`]'s coordinates) for each row
+/// of measured joint positions `joints [N, J]`: the sim arm's forward kinematics
+/// (`ArmGeometry::for_joints`, the geometry every sim world has), mapped to the image as the
+/// camera maps the table (x → x·w, y → (1 − y)·h). The target of `LossWeights::frame_gripper_aux`.
+pub fn gripper_xy(joints: &[f32], j: usize) -> Vec<f32> {
+    let arm = dynamind_sim::arm::ArmGeometry::for_joints(j);
+    joints
+        .chunks_exact(j.max(1))
+        .flat_map(|q| {
+            let [x, y] = arm.end_effector(q);
+            [2.0 * x - 1.0, 1.0 - 2.0 * y]
+        })
+        .collect()
+}
+
 /// Per frame of `steps`, the [`centroid`] `[x, y]` of each of `colours` in turn (`NaN` where the
 /// colour is not drawn, or is `None`): [`Episode::blocks_xy`] with every block colour,
 /// [`Episode::dest_xy`] with the destination's floor colour.
@@ -636,6 +651,46 @@ mod tests {
         }
         assert_eq!(checked, 30);
         assert!(near >= 24, "only {near} of 30 within 2 px");
+    }
+
+    #[test]
+    fn gripper_xy_is_where_the_camera_draws_the_gripper() {
+        // Sim worlds in several postures: gripper_xy of the measured joints is the world's own end
+        // effector in image coordinates, and the drawn fingers (colour [10, 10, 10]) centre on it
+        // within 1.5 px (they reach 3 cm behind the gripper centre and 2.5 cm ahead of it).
+        use dynamind_sim::camera::Camera;
+        use dynamind_sim::world::World;
+        let cam = Camera::new(64, 64);
+        let mut img = vec![0u8; cam.frame_len()];
+        let task = Task::from_id("reach/red").unwrap();
+        for seed in 0..8 {
+            let mut world = World::new(&dynamind_sim::default_config(), &task, seed);
+            let q: Vec<f32> = world.joint_positions().to_vec();
+            let target: Vec<f32> = q
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + 0.15 * (i as f32 - 1.0))
+                .collect();
+            world.set_joint_targets(&target);
+            for _ in 0..10 {
+                world.step(0.05);
+            }
+            let j = world.joint_positions().len();
+            let got = gripper_xy(world.joint_positions(), j);
+            let ee = world.end_effector();
+            let want = [2.0 * ee[0] - 1.0, 1.0 - 2.0 * ee[1]];
+            assert!((got[0] - want[0]).abs() < 1e-5 && (got[1] - want[1]).abs() < 1e-5);
+            cam.render(&world, &mut img);
+            let drawn = centroid(&img, 64, 64, [10, 10, 10]).expect("fingers drawn");
+            for ax in 0..2 {
+                assert!(
+                    (drawn[ax] - got[ax]).abs() < 3.0 / 64.0,
+                    "seed {seed}: {drawn:?} vs {got:?}"
+                );
+            }
+        }
+        // Two rows in, two points out.
+        assert_eq!(gripper_xy(&[0.0; 6], 3).len(), 4);
     }
 
     #[test]

@@ -474,6 +474,9 @@ pub struct AuxHeads {
     /// Frame embedding `e_t` → the destination region's image position `[x, y]`; present only
     /// when `LossWeights::frame_dest_aux` is on.
     pub frame_dest: Option<Linear>,
+    /// Frame embedding `e_t` → the gripper centre's image position `[x, y]`; present only when
+    /// `LossWeights::frame_gripper_aux` is on.
+    pub frame_gripper: Option<Linear>,
 }
 
 impl AuxHeads {
@@ -495,6 +498,7 @@ impl AuxHeads {
             joints: (weights.joints_aux > 0.0).then(|| zeros(spec.action_dim() - 1)),
             frame_target: (weights.frame_target_aux > 0.0).then(|| zeros(2)),
             frame_dest: (weights.frame_dest_aux > 0.0).then(|| zeros(2)),
+            frame_gripper: (weights.frame_gripper_aux > 0.0).then(|| zeros(2)),
         }
     }
 }

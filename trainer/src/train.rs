@@ -2,7 +2,7 @@
 //! and checkpoints.
 
 use crate::data::{
-    BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, per_frame, sample_batch,
+    BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, gripper_xy, per_frame, sample_batch,
     sample_frames,
 };
 use crate::files::{FileError, err, read_json, write_json};
@@ -55,6 +55,11 @@ pub struct LossWeights {
     /// region depends on the instruction, so, like `frame_target_aux`, it is meant for FiLM.
     #[serde(default)]
     pub frame_dest_aux: f32,
+    /// Masked MSE of a linear read-out of each `e_t` to the gripper centre's image position
+    /// (`data::gripper_xy` of the measured joints); 0 = off. The joints read-out does not give it:
+    /// the gripper is a non-linear function of the joints.
+    #[serde(default)]
+    pub frame_gripper_aux: f32,
     /// The score guard ([`crate::losses::score_guard_loss`]): keeps each window's score sum
     /// above `SCORE_FLOOR`, where eq. 2 is the weighted mean of the window's frames; 0 = off (what
     /// configurations written before it existed mean). Only the DynaMind variant with learned
@@ -76,6 +81,7 @@ impl LossWeights {
             || self.joints_aux > 0.0
             || self.frame_target_aux > 0.0
             || self.frame_dest_aux > 0.0
+            || self.frame_gripper_aux > 0.0
     }
 }
 
@@ -232,6 +238,7 @@ impl TrainConfig {
                 joints_aux: 0.0,
                 frame_target_aux: 0.0,
                 frame_dest_aux: 0.0,
+                frame_gripper_aux: 0.0,
                 score_guard: 1.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
@@ -328,6 +335,7 @@ impl TrainConfig {
             ("loss_weights.joints_aux", lw.joints_aux),
             ("loss_weights.frame_target_aux", lw.frame_target_aux),
             ("loss_weights.frame_dest_aux", lw.frame_dest_aux),
+            ("loss_weights.frame_gripper_aux", lw.frame_gripper_aux),
             ("loss_weights.score_guard", lw.score_guard),
             ("encoder_grad_scale", self.encoder_grad_scale),
             (
@@ -353,7 +361,8 @@ impl TrainConfig {
         if self.encoder_pretrain_steps > 0 && !lw.frame_aux() {
             return Err(format!(
                 "encoder_pretrain_steps = {}: pre-training trains the frame read-outs; \
-                 set loss_weights.blocks_aux, joints_aux, frame_target_aux or frame_dest_aux above 0",
+                 set loss_weights.blocks_aux, joints_aux, frame_target_aux, frame_dest_aux or \
+                 frame_gripper_aux above 0",
                 self.encoder_pretrain_steps
             ));
         }
@@ -721,8 +730,9 @@ pub fn scale_grad<const N: usize>(x: Tensor<N>, s: f32) -> Tensor<N> {
 
 /// The weighted frame read-out losses on embeddings `e [N, D]`: every block's image position
 /// (`truth.blocks_xy`, `NaN` = hidden), the joint positions (`truth.joints`), the named
-/// block's position (`truth.target_xy`) and its destination's (`truth.dest_xy`), over the frames
-/// with `valid[i]`. A weight of 0 (or a missing head) computes nothing.
+/// block's position (`truth.target_xy`), its destination's (`truth.dest_xy`) and the gripper's
+/// (`data::gripper_xy` of `truth.joints`), over the frames with `valid[i]`. A weight of 0 (or a
+/// missing head) computes nothing.
 pub fn frame_aux_loss(
     aux: &AuxHeads,
     e: Tensor<2>,
@@ -733,9 +743,14 @@ pub fn frame_aux_loss(
 ) -> Tensor<1> {
     let n = valid.len();
     let mut l = Tensor::<1>::zeros([1], device);
+    let gripper = match (&aux.frame_gripper, lw.frame_gripper_aux > 0.0) {
+        (Some(_), true) => gripper_xy(truth.joints, truth.joints.len() / n.max(1)),
+        _ => Vec::new(),
+    };
     for (head, weight, xy) in [
         (&aux.frame_target, lw.frame_target_aux, truth.target_xy),
         (&aux.frame_dest, lw.frame_dest_aux, truth.dest_xy),
+        (&aux.frame_gripper, lw.frame_gripper_aux, &gripper[..]),
     ] {
         let Some(head) = head.as_ref().filter(|_| weight > 0.0) else {
             continue;
@@ -1240,6 +1255,9 @@ pub struct PretrainKey {
     /// existed still match.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub dest_read_out: f32,
+    /// The gripper read-out's weight; left out at 0 like `dest_read_out`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub gripper_read_out: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -1275,6 +1293,7 @@ impl PretrainKey {
             ],
             read_outs: [lw.blocks_aux, lw.joints_aux, lw.frame_target_aux],
             dest_read_out: lw.frame_dest_aux,
+            gripper_read_out: lw.frame_gripper_aux,
         }
     }
 }
@@ -1862,6 +1881,34 @@ mod tests {
                 .frame_dest
                 .is_none()
         );
+    }
+
+    #[test]
+    fn the_gripper_read_out_trains_only_when_weighted() {
+        let _serial = crate::serial_test();
+        // The synthetic joints follow the drawn square, so the gripper position (their forward
+        // kinematics) is a smooth function of the image. Its head exists and its loss falls when
+        // the weight is on; the key names the weight, and leaves it out at 0.
+        let (mut cfg, eps) = tiny_run(1);
+        cfg.encoder_pretrain_steps = 60;
+        cfg.encoder_pretrain_frames = 32;
+        cfg.loss_weights.frame_gripper_aux = 1.0;
+        let key = PretrainKey::new(&cfg, "d", &eps);
+        assert_eq!(key.gripper_read_out, 1.0);
+        let mut tr = Trainer::new(cfg.clone(), &eps);
+        let aux = tr.net().aux.as_ref().unwrap();
+        assert!(aux.frame_gripper.is_some() && aux.frame_dest.is_none());
+        let mut losses = Vec::new();
+        tr.pretrain_encoder(&eps, |_, l| losses.push(l));
+        let (first, last) = (mean(&losses[..5]), mean(&losses[50..]));
+        assert!(last < 0.3 * first, "gripper read-out {first} → {last}");
+        cfg.loss_weights.frame_gripper_aux = 0.0;
+        cfg.loss_weights.frame_target_aux = 1.0;
+        let off = PretrainKey::new(&cfg, "d", &eps);
+        let json = serde_json::to_value(&off).unwrap();
+        assert!(json.get("gripper_read_out").is_none(), "{json}");
+        let tr = Trainer::new(cfg, &eps);
+        assert!(tr.net().aux.as_ref().unwrap().frame_gripper.is_none());
     }
 
     #[test]

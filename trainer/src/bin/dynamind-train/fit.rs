@@ -165,6 +165,11 @@ pub struct FitArgs {
     /// a zone; 0 = off; the recipe: 8; meant for --encoder-film, like the frame target).
     #[arg(long)]
     frame_dest_aux_weight: Option<f32>,
+    /// Weight of the auxiliary frame gripper loss: a training-only linear read-out of each frame
+    /// embedding must give the gripper centre's image position (forward kinematics of the
+    /// measured joints; 0 = off, the default).
+    #[arg(long)]
+    frame_gripper_aux_weight: Option<f32>,
     /// Weight of the score guard: keeps each window's FrameScorer sum above the floor where eq. 2
     /// is the weighted mean of its frames (below it the dynamics shrink toward 0; default 1,
     /// 0 = off).
@@ -315,6 +320,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.frame_dest_aux_weight {
         cfg.loss_weights.frame_dest_aux = x;
+    }
+    if let Some(x) = a.frame_gripper_aux_weight {
+        cfg.loss_weights.frame_gripper_aux = x;
     }
     if let Some(x) = a.score_guard_weight {
         cfg.loss_weights.score_guard = x;
