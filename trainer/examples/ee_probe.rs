@@ -110,7 +110,7 @@ fn main() -> anyhow::Result<()> {
     let fit_rows: Vec<_> = rows.iter().filter(|r| !r.0).collect();
     let test_rows: Vec<_> = rows.iter().filter(|r| r.0).collect();
     println!(
-        "{} probed frames ({} fit, {} measured), every {every}th tick of pick-and-place episodes",
+        "{} probed frames ({} fit, {} measured), one tick in {every} of pick-and-place episodes",
         rows.len(),
         fit_rows.len(),
         test_rows.len()
