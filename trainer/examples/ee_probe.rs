@@ -53,13 +53,12 @@ fn main() -> anyhow::Result<()> {
     for (k, ep) in picks.take(limit).enumerate() {
         let q = embed_instruction(&ep.instruction, d);
         let a = ep.actions.len() / ep.steps;
+        let grip = gripper_xy(&ep.joints, j);
         if let Some(i) =
             (0..ep.steps).find(|&i| dynamind_sim::gripper_closes(ep.actions[i * a + a - 1]))
         {
             let [bx, by] = ep.target_xy(i);
-            let [ex, ey] = gripper_xy(&ep.joints[i * j..(i + 1) * j], j)[..] else {
-                unreachable!("one row of joints gives one point")
-            };
+            let (ex, ey) = (grip[2 * i], grip[2 * i + 1]);
             let dist = f64::from(((bx - ex).powi(2) + (by - ey).powi(2)).sqrt()) * M_PER_UNIT;
             if dist.is_finite() {
                 at_close.push(dist);
@@ -73,9 +72,7 @@ fn main() -> anyhow::Result<()> {
             if !(bx.is_finite() && by.is_finite()) {
                 continue;
             }
-            let [ex, ey] = gripper_xy(&ep.joints[i * j..(i + 1) * j], j)[..] else {
-                unreachable!("one row of joints gives one point")
-            };
+            let (ex, ey) = (grip[2 * i], grip[2 * i + 1]);
             let (rx, ry) = (bx - ex, by - ey);
             let t = [bx, by, ex, ey, rx, ry, (rx * rx + ry * ry).sqrt()].map(f64::from);
             keep.push(t);
