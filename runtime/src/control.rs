@@ -20,8 +20,10 @@
 //!   from the tick on simulated time (demo, tests), or, with [`ControlLoop::with_heartbeat_thread`],
 //!   from [`crate::heartbeat`]'s thread, which beats only while this loop makes progress.
 //!
-//! Every tick takes a last look at the bus right before it sends: an e-stop that arrived while the
-//! engine ran turns this tick's commands into disable frames, not one more move.
+//! Every tick takes a last look at the bus right before it sends, and again before each enabled
+//! frame: an e-stop that arrived while the engine ran, or while the command was going out, turns
+//! the rest of this tick's commands into disable frames, not one more move. At most the one frame
+//! being written as the e-stop landed can follow it enabled.
 
 use crate::can::{Bus, BusErrorKind, Frame};
 use crate::engine::{Engine, EngineError, StepInfo};
@@ -243,7 +245,8 @@ pub struct Stats {
     pub heartbeats: u64,
     /// Ticks held because the bus was down (interface down or bus-off).
     pub bus_down_ticks: u64,
-    /// E-stops that arrived during a tick's work and stopped its commands (the last look).
+    /// E-stops that arrived during a tick's work or its sending and stopped its commands (the
+    /// last looks).
     pub estops_before_send: u64,
 }
 
@@ -320,6 +323,16 @@ pub fn parse_frame(cfg: &DeviceConfig, frame: &Frame) -> Incoming {
 
 /// Latency samples kept for percentiles (preallocated; later samples are not kept).
 const LATENCY_SAMPLES: usize = 1 << 16;
+
+/// How a command went out.
+enum Sent {
+    /// Every frame went out.
+    Heard,
+    /// The bus refused a frame (the rest were still tried).
+    NotHeard,
+    /// An e-stop landed before an enabled frame; that frame and the rest were not sent.
+    EStopLanded,
+}
 
 /// The control loop for one arm.
 pub struct ControlLoop<'c, B: Bus, P: Policy> {
@@ -585,16 +598,15 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         }
 
         // 4. The last look before acting: the engine may have run for a while, and an e-stop that
-        // came in meanwhile must stop this tick's commands, not the next tick's.
+        // came in meanwhile must stop this tick's commands, not the next tick's. Sending looks
+        // again before every enabled frame (step 6).
+        let look_us = clock.now_us();
         if !self.estop_latched {
-            self.receive(clock.now_us());
+            self.receive(look_us);
             if self.estop_latched {
-                self.stats.estops_before_send += 1;
-                self.stats.estop_ticks += 1;
-                self.mode = Mode::EStopped;
+                self.estop_stops_this_tick();
                 verdict = None;
                 command = self.last_safe;
-                self.publish();
             }
         }
 
@@ -620,13 +632,22 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         // 6. Send: the command (or hold), or disable frames while e-stopped.
         match (self.mode, command) {
             (Mode::EStopped, Some(cmd)) => {
-                self.send_command(&cmd, false);
+                self.send_command(&cmd, false, look_us);
             }
             (Mode::Running | Mode::Holding, Some(cmd)) => {
-                let heard = self.send_command(&cmd, true);
-                // Only a command the arm got is the base of the next step limit and the hold.
-                if heard {
-                    self.last_safe = Some(cmd);
+                match self.send_command(&cmd, true, look_us) {
+                    // Only a command the arm got is the base of the next step limit and the hold.
+                    Sent::Heard => self.last_safe = Some(cmd),
+                    Sent::NotHeard => {}
+                    Sent::EStopLanded => {
+                        // Mid-command: the rest of the tick is what step 4 would have done.
+                        self.estop_stops_this_tick();
+                        verdict = None;
+                        command = self.last_safe;
+                        if let Some(held) = command {
+                            self.send_command(&held, false, look_us);
+                        }
+                    }
                 }
             }
             _ => {}
@@ -672,15 +693,15 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
     /// Stops on request: one hold of the last safe command, then disable frames, a `Shutdown`
     /// fault and a final heartbeat.
     pub fn shutdown(&mut self, clock: &mut impl Clock) {
-        let _ = clock.now_us();
+        let now_us = clock.now_us();
         self.mode = Mode::ShutDown;
         self.publish();
         if let Some(cmd) = self.last_safe {
             // No enable frame while an e-stop is latched: only the disable.
             if !self.estop_latched {
-                self.send_command(&cmd, true);
+                self.send_command(&cmd, true, now_us);
             }
-            self.send_command(&cmd, false);
+            self.send_command(&cmd, false, now_us);
         }
         self.send_fault(Severity::Info, FaultCode::Shutdown, 0);
         self.send_heartbeat();
@@ -696,6 +717,15 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         } else {
             self.mode.node_state()
         }
+    }
+
+    /// An e-stop seen after the tick chose its mode stops this tick's commands: the tick becomes
+    /// an e-stopped one (the caller sends disable frames of the last safe command).
+    fn estop_stops_this_tick(&mut self) {
+        self.stats.estops_before_send += 1;
+        self.stats.estop_ticks += 1;
+        self.mode = Mode::EStopped;
+        self.publish();
     }
 
     fn publish(&self) {
@@ -810,12 +840,20 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
     }
 
     /// Sends one command (every joint, then the gripper); true if every frame went out.
-    fn send_command(&mut self, cmd: &Command, enable: bool) -> bool {
+    ///
+    /// Before every enabled frame it reads the bus once more (`now_us` stamps what it hears): an
+    /// e-stop that lands while the command goes out ends it there, so at most the one frame being
+    /// written as the e-stop arrived goes out enabled after it. Seen on the emulated aarch64 box:
+    /// a look only before the first frame let a whole command (4 frames, 0.4–1.0 ms) follow it.
+    fn send_command(&mut self, cmd: &Command, enable: bool, now_us: u64) -> Sent {
         use dynamind_firmware_config::protocol::JointCommandRepr;
         let mut all = true;
         let sequence = self.sequence;
         self.sequence = self.sequence.wrapping_add(1);
         for (i, j) in self.cfg.arm.joints.iter().enumerate() {
+            if enable && self.estop_landed(now_us) {
+                return Sent::EStopLanded;
+            }
             let repr = JointCommandRepr {
                 position_lsb: j.rad_to_lsb(cmd.joint_rad[i]),
                 // 0 = the firmware's own velocity limit for the joint.
@@ -828,6 +866,9 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
                 repr,
             });
         }
+        if enable && self.estop_landed(now_us) {
+            return Sent::EStopLanded;
+        }
         let g = &self.cfg.arm.gripper;
         all &= self.send(Message::GripperCommand(GripperCommandRepr {
             opening_um: mm_to_um(cmd.gripper_mm),
@@ -835,7 +876,15 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
             sequence,
             enable,
         }));
-        all
+        if all { Sent::Heard } else { Sent::NotHeard }
+    }
+
+    /// One more look at the bus before an enabled frame: true if an e-stop is latched now.
+    fn estop_landed(&mut self, now_us: u64) -> bool {
+        if !self.estop_latched {
+            self.receive(now_us);
+        }
+        self.estop_latched
     }
 
     fn send_heartbeat(&mut self) {

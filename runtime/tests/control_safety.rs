@@ -411,6 +411,84 @@ fn an_estop_arriving_during_the_engine_step_stops_that_ticks_commands() {
     assert_eq!(lp.stats().estops_before_send, 1);
 }
 
+/// Has the operator press the e-stop right after the loop's first joint command frame goes out,
+/// once armed: an e-stop landing in the middle of a command.
+struct EStopMidCommand<'c> {
+    inner: dynamind_runtime::can::virtual_bus::Endpoint,
+    operator: Arm,
+    cfg: &'c dynamind_firmware_config::DeviceConfig,
+    armed: std::rc::Rc<std::cell::Cell<bool>>,
+}
+
+impl Bus for EStopMidCommand<'_> {
+    fn send(&mut self, frame: &Frame) -> Result<(), dynamind_runtime::can::BusError> {
+        use embedded_can::Frame as _;
+        let sent = self.inner.send(frame);
+        let msg = Message::decode(self.cfg, frame.raw_id(), frame.is_extended(), frame.data());
+        if self.armed.get() && matches!(msg, Ok(Message::JointCommand { .. })) {
+            self.armed.set(false);
+            self.operator.estop(self.cfg, EStopCommand::Stop);
+        }
+        sent
+    }
+    fn recv(&mut self) -> Result<Option<Frame>, dynamind_runtime::can::BusError> {
+        self.inner.recv()
+    }
+}
+
+#[test]
+fn an_estop_landing_mid_command_stops_the_rest_of_it() {
+    // Regression (vcan_session on the emulated aarch64 box): the last look came only before the
+    // first frame, and an e-stop landing just after it let the whole command follow (4 enabled
+    // frames 0.4–1.0 ms after the e-stop on the bus).
+    rig!(cfg, bus, rig, ring, w, r);
+    let policy = Scripted::new(vec![vec![0.5, 0.0, 0.0, 0.0]], rig.clock.clone());
+    let armed = std::rc::Rc::new(std::cell::Cell::new(false));
+    let bus_side = EStopMidCommand {
+        inner: bus.endpoint(),
+        operator: Arm::new(&bus),
+        cfg: &cfg,
+        armed: armed.clone(),
+    };
+    let mut lp = ControlLoop::new(&cfg, bus_side, policy);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    let (_, first) = rig.tick(&mut lp, &mut w, &mut r);
+    let held = positions(&cfg, &first);
+    assert_eq!(joint_commands(&cfg, &first).len(), 3);
+    rig.arm.feedback(&cfg, &[0.0; 3]);
+    armed.set(true);
+    let (rep, sent) = rig.tick(&mut lp, &mut w, &mut r);
+    assert_eq!(rep.mode, Mode::EStopped);
+    assert_eq!(rep.command.map(|c| c.joint_rad[0]), Some(held[0]));
+    let cmds = joint_commands(&cfg, &sent);
+    // The one frame written before the e-stop landed, then disable frames of the held command.
+    assert_eq!(cmds.len(), 4, "{cmds:?}");
+    assert!(cmds[0].2, "the frame already sent: {cmds:?}");
+    assert!(
+        cmds[1..].iter().all(|c| !c.2),
+        "then disables only: {cmds:?}"
+    );
+    assert!(approx(&positions(&cfg, &sent)[1..], &held), "{cmds:?}");
+    let grippers: Vec<bool> = sent
+        .iter()
+        .filter_map(|m| match m {
+            Message::GripperCommand(g) => Some(g.enable),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        grippers,
+        vec![false],
+        "the gripper never got this tick's enable"
+    );
+    assert_eq!(faults(&sent), vec![FaultCode::EStopLatched]);
+    assert_eq!(lp.stats().estops_before_send, 1);
+    // The next tick is e-stopped from its start: disables only.
+    let (rep, sent) = rig.tick(&mut lp, &mut w, &mut r);
+    assert_eq!(rep.mode, Mode::EStopped);
+    assert!(joint_commands(&cfg, &sent).iter().all(|c| !c.2));
+}
+
 #[test]
 fn shutdown_while_estopped_only_disables_and_still_reports_estopped() {
     rig!(cfg, bus, rig, ring, w, r);
