@@ -839,7 +839,7 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         }
     }
 
-    /// Sends one command (every joint, then the gripper); true if every frame went out.
+    /// Sends one command (every joint, then the gripper) and says how it went out ([`Sent`]).
     ///
     /// Before every enabled frame it reads the bus once more (`now_us` stamps what it hears): an
     /// e-stop that lands while the command goes out ends it there, so at most the one frame being
