@@ -601,13 +601,10 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         // came in meanwhile must stop this tick's commands, not the next tick's. Sending looks
         // again before every enabled frame (step 6).
         let look_us = clock.now_us();
-        if !self.estop_latched {
-            self.receive(look_us);
-            if self.estop_latched {
-                self.estop_stops_this_tick();
-                verdict = None;
-                command = self.last_safe;
-            }
+        if !self.estop_latched && self.estop_landed(look_us) {
+            self.estop_stops_this_tick();
+            verdict = None;
+            command = self.last_safe;
         }
 
         // Whether this tick starts with the bus down: its first successful send ends the outage.
@@ -879,7 +876,8 @@ impl<'c, B: Bus, P: Policy> ControlLoop<'c, B, P> {
         if all { Sent::Heard } else { Sent::NotHeard }
     }
 
-    /// One more look at the bus before an enabled frame: true if an e-stop is latched now.
+    /// One more look at the bus (step 4, and before each enabled frame): true if an e-stop is
+    /// latched now.
     fn estop_landed(&mut self, now_us: u64) -> bool {
         if !self.estop_latched {
             self.receive(now_us);
