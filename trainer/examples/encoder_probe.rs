@@ -59,6 +59,7 @@ fn main() -> anyhow::Result<()> {
         frame_target_aux: 0.0,
         frame_dest_aux: 0.0,
         frame_gripper_aux: 0.0,
+        frame_near_aux: 0.0,
         score_guard: 0.0,
     };
     let mut net = TrainNet {

@@ -50,6 +50,24 @@ pub fn gripper_xy(joints: &[f32], j: usize) -> Vec<f32> {
         .collect()
 }
 
+/// σ of [`nearness`] in image units (−1..1 across the 1 m table): 3 cm.
+pub const NEAR_SIGMA: f32 = 0.06;
+
+/// Per frame, how near the gripper (`gripper [N, 2]`, [`gripper_xy`]) is to the named block
+/// (`target [N, 2]`, [`Episode::target_xy`]): `exp(−d² / 2σ²)` of their image distance `d`, with
+/// σ = [`NEAR_SIGMA`]; `NaN` where the block is hidden. The target of
+/// `LossWeights::frame_near_aux`.
+pub fn nearness(gripper: &[f32], target: &[f32]) -> Vec<f32> {
+    gripper
+        .chunks_exact(2)
+        .zip(target.chunks_exact(2))
+        .map(|(g, t)| {
+            let d2 = (g[0] - t[0]).powi(2) + (g[1] - t[1]).powi(2);
+            (-d2 / (2.0 * NEAR_SIGMA * NEAR_SIGMA)).exp()
+        })
+        .collect()
+}
+
 /// Per frame of `steps`, the [`centroid`] `[x, y]` of each of `colours` in turn (`NaN` where the
 /// colour is not drawn, or is `None`): [`Episode::blocks_xy`] with every block colour,
 /// [`Episode::dest_xy`] with the destination's floor colour.
@@ -651,6 +669,20 @@ mod tests {
         }
         assert_eq!(checked, 30);
         assert!(near >= 24, "only {near} of 30 within 2 px");
+    }
+
+    #[test]
+    fn nearness_by_hand() {
+        // At the block 1; one σ (3 cm = 0.06 image units) away e^(−1/2); two σ away along both
+        // axes (d² = 2·0.12²) e^(−4); a hidden block (NaN) stays NaN.
+        let g = [0.1, 0.2, 0.1, 0.2, 0.0, 0.0, 0.5, 0.5];
+        let t = [0.1, 0.2, 0.1, 0.26, 0.12, 0.12, f32::NAN, f32::NAN];
+        let n = nearness(&g, &t);
+        assert_eq!(n.len(), 4);
+        assert!((n[0] - 1.0).abs() < 1e-6, "{n:?}");
+        assert!((n[1] - (-0.5f32).exp()).abs() < 1e-5, "{n:?}");
+        assert!((n[2] - (-4.0f32).exp()).abs() < 1e-5, "{n:?}");
+        assert!(n[3].is_nan());
     }
 
     #[test]

@@ -477,6 +477,9 @@ pub struct AuxHeads {
     /// Frame embedding `e_t` → the gripper centre's image position `[x, y]`; present only when
     /// `LossWeights::frame_gripper_aux` is on.
     pub frame_gripper: Option<Linear>,
+    /// Frame embedding `e_t` → the gripper's nearness to the named block (one value); present
+    /// only when `LossWeights::frame_near_aux` is on.
+    pub frame_near: Option<Linear>,
 }
 
 impl AuxHeads {
@@ -499,6 +502,7 @@ impl AuxHeads {
             frame_target: (weights.frame_target_aux > 0.0).then(|| zeros(2)),
             frame_dest: (weights.frame_dest_aux > 0.0).then(|| zeros(2)),
             frame_gripper: (weights.frame_gripper_aux > 0.0).then(|| zeros(2)),
+            frame_near: (weights.frame_near_aux > 0.0).then(|| zeros(1)),
         }
     }
 }

@@ -2,8 +2,8 @@
 //! and checkpoints.
 
 use crate::data::{
-    BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, gripper_xy, per_frame, sample_batch,
-    sample_frames,
+    BLOCKS_XY, Batch, Episode, FrameTruth, embed_instruction, gripper_xy, nearness, per_frame,
+    sample_batch, sample_frames,
 };
 use crate::files::{FileError, err, read_json, write_json};
 use crate::losses::{
@@ -60,6 +60,12 @@ pub struct LossWeights {
     /// the gripper is a non-linear function of the joints.
     #[serde(default)]
     pub frame_gripper_aux: f32,
+    /// Masked MSE of a linear read-out of each `e_t` to how near the gripper is to the named
+    /// block: `data::nearness` of `data::gripper_xy` and `Episode::target_xy`, 1 at the block and
+    /// falling off over a few centimetres; 0 = off. Unlike the gripper's position it says nothing
+    /// about where the arm is away from the block.
+    #[serde(default)]
+    pub frame_near_aux: f32,
     /// The score guard ([`crate::losses::score_guard_loss`]): keeps each window's score sum
     /// above `SCORE_FLOOR`, where eq. 2 is the weighted mean of the window's frames; 0 = off (what
     /// configurations written before it existed mean). Only the DynaMind variant with learned
@@ -82,6 +88,7 @@ impl LossWeights {
             || self.frame_target_aux > 0.0
             || self.frame_dest_aux > 0.0
             || self.frame_gripper_aux > 0.0
+            || self.frame_near_aux > 0.0
     }
 }
 
@@ -239,6 +246,7 @@ impl TrainConfig {
                 frame_target_aux: 0.0,
                 frame_dest_aux: 0.0,
                 frame_gripper_aux: 0.0,
+                frame_near_aux: 0.0,
                 score_guard: 1.0,
             },
             seq_reduce: SeqReduce::MeanCosine,
@@ -336,6 +344,7 @@ impl TrainConfig {
             ("loss_weights.frame_target_aux", lw.frame_target_aux),
             ("loss_weights.frame_dest_aux", lw.frame_dest_aux),
             ("loss_weights.frame_gripper_aux", lw.frame_gripper_aux),
+            ("loss_weights.frame_near_aux", lw.frame_near_aux),
             ("loss_weights.score_guard", lw.score_guard),
             ("encoder_grad_scale", self.encoder_grad_scale),
             (
@@ -361,8 +370,8 @@ impl TrainConfig {
         if self.encoder_pretrain_steps > 0 && !lw.frame_aux() {
             return Err(format!(
                 "encoder_pretrain_steps = {}: pre-training trains the frame read-outs; \
-                 set loss_weights.blocks_aux, joints_aux, frame_target_aux, frame_dest_aux or \
-                 frame_gripper_aux above 0",
+                 set loss_weights.blocks_aux, joints_aux, frame_target_aux, frame_dest_aux, \
+                 frame_gripper_aux or frame_near_aux above 0",
                 self.encoder_pretrain_steps
             ));
         }
@@ -730,9 +739,10 @@ pub fn scale_grad<const N: usize>(x: Tensor<N>, s: f32) -> Tensor<N> {
 
 /// The weighted frame read-out losses on embeddings `e [N, D]`: every block's image position
 /// (`truth.blocks_xy`, `NaN` = hidden), the joint positions (`truth.joints`), the named
-/// block's position (`truth.target_xy`), its destination's (`truth.dest_xy`) and the gripper's
-/// (`data::gripper_xy` of `truth.joints`), over the frames with `valid[i]`. A weight of 0 (or a
-/// missing head) computes nothing.
+/// block's position (`truth.target_xy`), its destination's (`truth.dest_xy`), the gripper's
+/// (`data::gripper_xy` of `truth.joints`) and its nearness to the named block
+/// (`data::nearness`), over the frames with `valid[i]`. A weight of 0 (or a missing head)
+/// computes nothing.
 pub fn frame_aux_loss(
     aux: &AuxHeads,
     e: Tensor<2>,
@@ -743,9 +753,12 @@ pub fn frame_aux_loss(
 ) -> Tensor<1> {
     let n = valid.len();
     let mut l = Tensor::<1>::zeros([1], device);
-    let gripper = match (&aux.frame_gripper, lw.frame_gripper_aux > 0.0) {
-        (Some(_), true) => gripper_xy(truth.joints, truth.joints.len() / n.max(1)),
-        _ => Vec::new(),
+    let gripper_on = aux.frame_gripper.is_some() && lw.frame_gripper_aux > 0.0;
+    let near_on = aux.frame_near.is_some() && lw.frame_near_aux > 0.0;
+    let gripper = if gripper_on || near_on {
+        gripper_xy(truth.joints, truth.joints.len() / n.max(1))
+    } else {
+        Vec::new()
     };
     for (head, weight, xy) in [
         (&aux.frame_target, lw.frame_target_aux, truth.target_xy),
@@ -779,6 +792,21 @@ pub fn frame_aux_loss(
             tensor(mask, [n, k], device),
         )
         .mul_scalar(lw.blocks_aux);
+    }
+    if let (Some(head), true) = (&aux.frame_near, near_on) {
+        let near = nearness(&gripper, truth.target_xy);
+        let mask: Vec<f32> = near
+            .iter()
+            .zip(valid)
+            .map(|(v, &ok)| f32::from(u8::from(ok && v.is_finite())))
+            .collect();
+        let vals = near.iter().map(|v| if v.is_finite() { *v } else { 0.0 });
+        l = l + masked_mse(
+            head.forward(e.clone()).reshape([n, 1, 1]),
+            tensor(vals.collect(), [n, 1, 1], device),
+            tensor(mask, [n, 1], device),
+        )
+        .mul_scalar(lw.frame_near_aux);
     }
     if let (Some(head), true) = (&aux.joints, lw.joints_aux > 0.0) {
         let j = truth.joints.len() / n.max(1);
@@ -1258,6 +1286,9 @@ pub struct PretrainKey {
     /// The gripper read-out's weight; left out at 0 like `dest_read_out`.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub gripper_read_out: f32,
+    /// The nearness read-out's weight; left out at 0 like `dest_read_out`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub near_read_out: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -1294,6 +1325,7 @@ impl PretrainKey {
             read_outs: [lw.blocks_aux, lw.joints_aux, lw.frame_target_aux],
             dest_read_out: lw.frame_dest_aux,
             gripper_read_out: lw.frame_gripper_aux,
+            near_read_out: lw.frame_near_aux,
         }
     }
 }
@@ -1883,32 +1915,71 @@ mod tests {
         );
     }
 
+    /// A frame read-out that only its own weight turns on: with `set(weights, 1)` its head
+    /// (`head`) exists and pre-training's loss falls on the tiny run's episodes after `prepare`;
+    /// the key names the weight as `key_field`, and at 0 leaves it out and has no head.
+    fn read_out_trains_only_when_weighted(
+        set: fn(&mut LossWeights, f32),
+        head: fn(&crate::model::AuxHeads) -> bool,
+        key_field: &str,
+        prepare: fn(&mut [Episode]),
+    ) {
+        let (mut cfg, mut eps) = tiny_run(1);
+        prepare(&mut eps);
+        cfg.encoder_pretrain_steps = 60;
+        cfg.encoder_pretrain_frames = 32;
+        set(&mut cfg.loss_weights, 1.0);
+        let key = serde_json::to_value(PretrainKey::new(&cfg, "d", &eps)).unwrap();
+        assert_eq!(key.get(key_field), Some(&serde_json::json!(1.0)), "{key}");
+        let mut tr = Trainer::new(cfg.clone(), &eps);
+        let aux = tr.net().aux.as_ref().unwrap();
+        assert!(head(aux) && aux.frame_dest.is_none());
+        let mut losses = Vec::new();
+        tr.pretrain_encoder(&eps, |_, l| losses.push(l));
+        let (first, last) = (mean(&losses[..5]), mean(&losses[50..]));
+        assert!(last < 0.3 * first, "{key_field} {first} → {last}");
+        set(&mut cfg.loss_weights, 0.0);
+        cfg.loss_weights.frame_target_aux = 1.0;
+        let off = serde_json::to_value(PretrainKey::new(&cfg, "d", &eps)).unwrap();
+        assert!(off.get(key_field).is_none(), "{off}");
+        let tr = Trainer::new(cfg, &eps);
+        assert!(!head(tr.net().aux.as_ref().unwrap()));
+    }
+
     #[test]
     fn the_gripper_read_out_trains_only_when_weighted() {
         let _serial = crate::serial_test();
         // The synthetic joints follow the drawn square, so the gripper position (their forward
-        // kinematics) is a smooth function of the image. Its head exists and its loss falls when
-        // the weight is on; the key names the weight, and leaves it out at 0.
-        let (mut cfg, eps) = tiny_run(1);
-        cfg.encoder_pretrain_steps = 60;
-        cfg.encoder_pretrain_frames = 32;
-        cfg.loss_weights.frame_gripper_aux = 1.0;
-        let key = PretrainKey::new(&cfg, "d", &eps);
-        assert_eq!(key.gripper_read_out, 1.0);
-        let mut tr = Trainer::new(cfg.clone(), &eps);
-        let aux = tr.net().aux.as_ref().unwrap();
-        assert!(aux.frame_gripper.is_some() && aux.frame_dest.is_none());
-        let mut losses = Vec::new();
-        tr.pretrain_encoder(&eps, |_, l| losses.push(l));
-        let (first, last) = (mean(&losses[..5]), mean(&losses[50..]));
-        assert!(last < 0.3 * first, "gripper read-out {first} → {last}");
-        cfg.loss_weights.frame_gripper_aux = 0.0;
-        cfg.loss_weights.frame_target_aux = 1.0;
-        let off = PretrainKey::new(&cfg, "d", &eps);
-        let json = serde_json::to_value(&off).unwrap();
-        assert!(json.get("gripper_read_out").is_none(), "{json}");
-        let tr = Trainer::new(cfg, &eps);
-        assert!(tr.net().aux.as_ref().unwrap().frame_gripper.is_none());
+        // kinematics) is a smooth function of the image.
+        read_out_trains_only_when_weighted(
+            |w, x| w.frame_gripper_aux = x,
+            |a| a.frame_gripper.is_some(),
+            "gripper_read_out",
+            |_| {},
+        );
+    }
+
+    #[test]
+    fn the_nearness_read_out_trains_only_when_weighted() {
+        let _serial = crate::serial_test();
+        read_out_trains_only_when_weighted(
+            |w, x| w.frame_near_aux = x,
+            |a| a.frame_near.is_some(),
+            "near_read_out",
+            // The synthetic named corner is nowhere near the gripper (nearness ≈ 0, nothing to
+            // learn): put it under the gripper, so the read-out must learn nearness 1.
+            |eps| {
+                for ep in eps {
+                    let j = ep.joints.len() / ep.steps;
+                    let k = 2 * ep.named.expect("synthetic episodes name their block");
+                    let g = gripper_xy(&ep.joints, j);
+                    for t in 0..ep.steps {
+                        let at = t * BLOCKS_XY + k;
+                        ep.blocks_xy[at..at + 2].copy_from_slice(&g[2 * t..2 * t + 2]);
+                    }
+                }
+            },
+        );
     }
 
     #[test]

@@ -170,6 +170,11 @@ pub struct FitArgs {
     /// measured joints; 0 = off, the default).
     #[arg(long)]
     frame_gripper_aux_weight: Option<f32>,
+    /// Weight of the auxiliary frame nearness loss: a training-only linear read-out of each frame
+    /// embedding must give how near the gripper is to the named block (1 at the block, falling
+    /// off over a few centimetres; 0 = off, the default).
+    #[arg(long)]
+    frame_near_aux_weight: Option<f32>,
     /// Weight of the score guard: keeps each window's FrameScorer sum above the floor where eq. 2
     /// is the weighted mean of its frames (below it the dynamics shrink toward 0; default 1,
     /// 0 = off).
@@ -323,6 +328,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(x) = a.frame_gripper_aux_weight {
         cfg.loss_weights.frame_gripper_aux = x;
+    }
+    if let Some(x) = a.frame_near_aux_weight {
+        cfg.loss_weights.frame_near_aux = x;
     }
     if let Some(x) = a.score_guard_weight {
         cfg.loss_weights.score_guard = x;
