@@ -16,11 +16,10 @@
 use burn::tensor::Device;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
-use dynamind_sim::rng::{Rng as SimRng, derive_seed};
-use dynamind_sim::tasks::{HELD_OUT_FROM, Task, TaskFamily};
+use dynamind_sim::tasks::TaskFamily;
 use dynamind_trainer::data::embed_instruction;
+use dynamind_trainer::eval::{eval_episode, run_episodes};
 use dynamind_trainer::files::{load_model, read_spec};
-use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -42,89 +41,79 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::flex();
     let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
     let cfg = dynamind_sim::default_config();
+    // `eval --seed 1000`'s worlds and its seed for the random weightings.
     let seed = 1000u64;
-    let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
-    let (h, w) = (
+    let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap_or(0) as u64;
+    let camera = Camera::new(
         usize::from(spec.image_height),
         usize::from(spec.image_width),
     );
-    let d = usize::from(spec.embed_dim);
     let (mut envs, mut qs) = (Vec::new(), Vec::new());
     for i in 0..n {
-        let s = derive_seed(seed, 1000 * fi + i as u64);
-        let mut rng = SimRng::new(s);
-        let task = Task::sample(fam, &mut rng);
+        let ep = eval_episode(&cfg, fam, i, seed, false, camera);
         qs.push(embed_instruction(
-            &task.instruction(rng.below(HELD_OUT_FROM)),
-            d,
+            &ep.instruction,
+            usize::from(spec.embed_dim),
         ));
-        envs.push(Env::new(&cfg, &task, s, Camera::new(h, w)));
+        envs.push(ep.env);
     }
-    let starts: Vec<Vec<f32>> = envs
+    let j = spec.action_dim() - 1;
+    // Per episode: the command sent last tick, ticks left to hold, ticks left to keep open.
+    let mut sent: Vec<Vec<f32>> = envs
         .iter()
-        .map(|e| e.world().joint_positions().to_vec())
+        .map(|e| {
+            e.world()
+                .joint_positions()
+                .iter()
+                .copied()
+                .chain([0.0])
+                .collect()
+        })
         .collect();
-    let mut stepper = Stepper::new(&model, &spec, &qs, &starts, &dev, seed ^ fi);
-    let (a, px) = (spec.action_dim(), 3 * h * w);
-    let j = a - 1;
-    let mut images = vec![0u8; n * px];
-    let mut sent: Vec<Vec<f32>> = starts
-        .iter()
-        .map(|s| s.iter().copied().chain([0.0]).collect())
-        .collect();
-    let mut left = vec![0usize; n];
-    let mut open_left = vec![0usize; n];
+    let (mut left, mut open_left) = (vec![0usize; n], vec![0usize; n]);
     let (mut switches, mut held, mut reopened) = (0usize, 0usize, 0usize);
-    let max = envs.iter().map(Env::max_steps).max().unwrap_or(0);
-    for _ in 0..max {
-        if envs.iter().all(Env::done) {
-            break;
+    let adjust = |i: usize, env: &Env, cmd: &mut [f32]| {
+        let live = !env.done();
+        let world = env.world();
+        let mut changed = false;
+        if reopen > 0 && live && world.gripper_shut() && world.carried().is_none() {
+            if open_left[i] == 0 {
+                reopened += 1;
+            }
+            open_left[i] = reopen;
         }
-        for (i, env) in envs.iter().enumerate() {
-            if !env.done() {
-                env.observe(&mut images[i * px..(i + 1) * px]);
-            }
+        if open_left[i] > 0 {
+            open_left[i] -= 1;
+            cmd[j] = 0.0;
+            changed = true;
         }
-        let joints: Vec<f32> = envs
-            .iter()
-            .flat_map(|e| e.world().joint_positions().to_vec())
-            .collect();
-        let recs = stepper.step(&images, &joints);
-        for (i, (env, rec)) in envs.iter_mut().zip(&recs).enumerate() {
-            let mut cmd = rec.command.clone();
-            let world = env.world();
-            if reopen > 0 && world.gripper_shut() && world.carried().is_none() && !env.done() {
-                if open_left[i] == 0 {
-                    reopened += 1;
-                }
-                open_left[i] = reopen;
-            }
-            if open_left[i] > 0 {
-                open_left[i] -= 1;
-                cmd[j] = 0.0;
-                stepper.force_command(i, &cmd, &cmd[..j]);
-            }
-            let closes = cmd[j] > 0.5;
-            if !closes {
-                left[i] = 0;
-            } else if sent[i][j] < 0.5 {
-                left[i] = hold;
-                if !env.done() {
-                    switches += 1;
-                }
-            }
-            if closes && left[i] > 0 {
-                left[i] -= 1;
-                cmd[..j].copy_from_slice(&sent[i][..j]);
-                stepper.force_command(i, &cmd, &cmd[..j]);
-                held += usize::from(!env.done());
-            }
-            if !env.done() {
-                env.step(&cmd).map_err(|e| anyhow::anyhow!("{e}"))?;
-            }
-            sent[i] = cmd;
+        let closes = cmd[j] > 0.5;
+        if !closes {
+            left[i] = 0;
+        } else if sent[i][j] < 0.5 {
+            left[i] = hold;
+            switches += usize::from(live);
         }
-    }
+        if closes && left[i] > 0 {
+            left[i] -= 1;
+            cmd[..j].copy_from_slice(&sent[i][..j]);
+            held += usize::from(live);
+            changed = true;
+        }
+        sent[i].copy_from_slice(cmd);
+        changed
+    };
+    run_episodes(
+        &model,
+        &spec,
+        &mut envs,
+        &qs,
+        &dev,
+        seed ^ fi,
+        |_, _| {},
+        adjust,
+    )
+    .map_err(anyhow::Error::msg)?;
     let ok = envs.iter().filter(|e| e.success()).count();
     println!(
         "{} HOLD={hold} REOPEN={reopen}: {ok}/{n} succeeded; {switches} open→close switches, \

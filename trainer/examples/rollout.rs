@@ -20,9 +20,10 @@ use dynamind_firmware_config::model::gripper_closes;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
 use dynamind_sim::expert::Expert;
-use dynamind_sim::rng::{Rng as SimRng, derive_seed};
-use dynamind_sim::tasks::{HELD_OUT_FROM, SubtaskKind, Task, TaskFamily, Zone};
+use dynamind_sim::rng::derive_seed;
+use dynamind_sim::tasks::{SubtaskKind, Task, TaskFamily, Zone};
 use dynamind_trainer::data::embed_instruction;
+use dynamind_trainer::eval::{EvalEpisode, eval_episode};
 use dynamind_trainer::files::{load_model, read_spec};
 use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
@@ -37,7 +38,6 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::flex();
     let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
     let cfg = dynamind_sim::default_config();
-    let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
     let px = 3 * 64 * 64;
     // [succeeded?][tick range] → (ticks, |policy step|, |expert step|, cosine, stalls)
     const RANGES: [usize; 5] = [0, 5, 10, 20, 40];
@@ -59,13 +59,15 @@ fn main() -> anyhow::Result<()> {
     // and whether the block was carried within `FIRST_CLOSE_TICKS` of it.
     const FIRST_CLOSE_TICKS: usize = 3;
     let mut first_closes: [Vec<(f32, bool)>; 2] = [Vec::new(), Vec::new()];
-    for i in 0..n as u64 {
-        let s = derive_seed(1000, 1000 * fi + i);
-        let mut rng = SimRng::new(s);
-        let task = Task::sample(fam, &mut rng);
-        let p = rng.below(HELD_OUT_FROM);
-        let q = embed_instruction(&task.instruction(p), usize::from(spec.embed_dim));
-        let mut env = Env::new(&cfg, &task, s, Camera::new(64, 64));
+    for i in 0..n {
+        // `eval --seed 1000`'s worlds, training phrasings.
+        let EvalEpisode {
+            seed: s,
+            task,
+            instruction,
+            mut env,
+        } = eval_episode(&cfg, fam, i, 1000, false, Camera::new(64, 64));
+        let q = embed_instruction(&instruction, usize::from(spec.embed_dim));
         let start = env.world().joint_positions().to_vec();
         let mut st = Stepper::new(
             &model,
@@ -93,7 +95,7 @@ fn main() -> anyhow::Result<()> {
             SubtaskKind::PickPlaceZone(z) => Some(w.zone(z)),
             _ => None,
         };
-        println!("== episode {i}: {}", task.instruction(p));
+        println!("== episode {i}: {instruction}");
         while !env.done() {
             env.observe(&mut img);
             let rec = st.step(&img, env.world().joint_positions()).remove(0);

@@ -64,7 +64,17 @@ fn main() -> anyhow::Result<()> {
             "{file}: the replayed first frame differs from the recorded one"
         );
     }
-    run_episodes(&model, &spec, &mut envs, &qs, &dev, 0, |_, _| {}).map_err(anyhow::Error::msg)?;
+    run_episodes(
+        &model,
+        &spec,
+        &mut envs,
+        &qs,
+        &dev,
+        0,
+        |_, _| {},
+        |_, _, _| false,
+    )
+    .map_err(anyhow::Error::msg)?;
     let ok = envs.iter().filter(|e| e.success()).count();
     println!(
         "{}: {ok}/{} successes on the training worlds of {}",

@@ -61,9 +61,55 @@ pub struct EvalPlan {
     pub held_out: bool,
 }
 
+/// One episode of an evaluation: what [`eval_episode`] lays out.
+#[derive(Debug)]
+pub struct EvalEpisode {
+    /// The episode seed (`derive_seed(seed, 1000·f + i)`).
+    pub seed: u64,
+    /// The task.
+    pub task: Task,
+    /// Its instruction, in the phrasing drawn for the episode.
+    pub instruction: String,
+    /// The world, at its start.
+    pub env: Env,
+}
+
+/// Episode `i` of family `fam` in an evaluation with base seed `seed`: laid out from
+/// `derive_seed(seed, 1000·f + i)` (`f` the family's place in [`TaskFamily::ALL`]), with a
+/// training phrasing or, with `held_out`, a held-out one. [`evaluate`] and the diagnostics that
+/// replay its worlds lay them out here, so they run the same ones.
+pub fn eval_episode(
+    cfg: &dynamind_firmware_config::DeviceConfig,
+    fam: TaskFamily,
+    i: usize,
+    seed: u64,
+    held_out: bool,
+    camera: Camera,
+) -> EvalEpisode {
+    let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap_or(0) as u64;
+    let s = derive_seed(seed, 1000 * fi + i as u64);
+    let mut rng = SimRng::new(s);
+    let task = Task::sample(fam, &mut rng);
+    let p = if held_out {
+        HELD_OUT_FROM + rng.below(PHRASINGS - HELD_OUT_FROM)
+    } else {
+        rng.below(HELD_OUT_FROM)
+    };
+    EvalEpisode {
+        seed: s,
+        instruction: task.instruction(p),
+        env: Env::new(cfg, &task, s, camera),
+        task,
+    }
+}
+
 /// Run `envs` closed loop side by side, episode `i` with instruction embedding `qs[i]`, each
 /// from its arm's measured start position, until every one is done; `progress(tick, max)` after
-/// each tick. `seed` drives the random weightings.
+/// each tick. `seed` drives the random weightings. `adjust(i, env, command)` may change episode
+/// `i`'s command (`[A]`, gripper 1.0 / 0.0) before it is sent and returns whether it did; the
+/// policy's history then holds what was sent, as the runtime's does (the evaluation passes
+/// `|_, _, _| false`; diagnostics such as `--example hold_on_close` intervene).
+#[allow(clippy::too_many_arguments)]
 pub fn run_episodes(
     model: &DynaMind,
     spec: &ModelSpec,
@@ -72,6 +118,7 @@ pub fn run_episodes(
     device: &Device,
     seed: u64,
     mut progress: impl FnMut(usize, usize),
+    mut adjust: impl FnMut(usize, &Env, &mut [f32]) -> bool,
 ) -> Result<(), String> {
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let starts: Vec<Vec<f32>> = envs
@@ -96,10 +143,14 @@ pub fn run_episodes(
         for env in envs.iter() {
             joints.extend_from_slice(env.world().joint_positions());
         }
-        let recs = stepper.step(&images, &joints);
-        for (env, rec) in envs.iter_mut().zip(&recs) {
+        let mut recs = stepper.step(&images, &joints);
+        for (i, (env, rec)) in envs.iter_mut().zip(&mut recs).enumerate() {
+            let command = &mut rec.command;
+            if adjust(i, env, command) {
+                stepper.force_command(i, command, &command[..command.len() - 1]);
+            }
             if !env.done() {
-                env.step(&rec.command).map_err(|e| e.to_string())?;
+                env.step(command).map_err(|e| e.to_string())?;
             }
         }
         progress(tick, max);
@@ -144,17 +195,10 @@ pub fn evaluate(
         let mut qs = Vec::with_capacity(episodes);
         let mut subtasks_total = 0;
         for i in 0..episodes {
-            let s = derive_seed(seed, 1000 * fi + i as u64);
-            let mut rng = SimRng::new(s);
-            let task = Task::sample(fam, &mut rng);
-            let p = if held_out {
-                HELD_OUT_FROM + rng.below(PHRASINGS - HELD_OUT_FROM)
-            } else {
-                rng.below(HELD_OUT_FROM)
-            };
-            qs.push(embed_instruction(&task.instruction(p), d));
-            subtasks_total += task.subtasks.len();
-            envs.push(Env::new(&cfg, &task, s, camera));
+            let ep = eval_episode(&cfg, fam, i, seed, held_out, camera);
+            qs.push(embed_instruction(&ep.instruction, d));
+            subtasks_total += ep.task.subtasks.len();
+            envs.push(ep.env);
         }
         run_episodes(
             model,
@@ -164,6 +208,7 @@ pub fn evaluate(
             device,
             seed ^ fi,
             |tick, max| progress(fam.name(), tick, max),
+            |_, _, _| false,
         )?;
         let successes = envs.iter().filter(|e| e.success()).count();
         out.push(FamilyResult {
@@ -380,13 +425,15 @@ mod tests {
             TaskFamily::Push,
             TaskFamily::Composite,
         ] {
-            let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap() as u64;
             let mut ok = 0;
             for i in 0..20 {
-                let s = derive_seed(1000, 1000 * fi + i);
-                let task = Task::sample(fam, &mut SimRng::new(s));
-                let mut env = Env::new(&cfg, &task, s, camera);
-                let mut x = dynamind_sim::expert::Expert::new(&task, s);
+                let EvalEpisode {
+                    seed,
+                    task,
+                    mut env,
+                    ..
+                } = eval_episode(&cfg, fam, i, 1000, false, camera);
+                let mut x = dynamind_sim::expert::Expert::new(&task, seed);
                 while !env.done() {
                     let a = x.act(env.world());
                     env.step(&to_command(&a)).unwrap();
