@@ -10,6 +10,7 @@
 //! | `joint_positions` | f32 | `[T, J]` | measured joint positions when frame `t` was taken (rad) |
 //! | `gripper_opening_mm` | f32 | `[T]` | measured gripper opening when frame `t` was taken |
 //! | `subtask_done` | u8 | `[T, S]` | 1 once subtask `s` is complete, as of the end of step `t` |
+//! | `expert_actions` | f32 | `[T, A]` | only in a relabelled episode (`relabelled`): the expert's label for the state of step `t`, where `actions` is what was sent |
 //!
 //! The safetensors `__metadata__` repeats the index entry's fields as strings. Files are written
 //! by this module (keys sorted, no hash maps) so the same seed gives byte-identical files; they
@@ -97,6 +98,15 @@ pub struct EpisodeInfo {
     /// takes over from there. 0 (the default, and absent from older files): all expert.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub detour_ticks: usize,
+    /// A policy's rollout relabelled by the expert ([`record_relabelled_episode`], DAgger): the
+    /// file's `expert_actions` are the labels, its `actions` what was sent. False (the default,
+    /// and absent from older files): the actions are the labels.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub relabelled: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn is_zero(n: &usize) -> bool {
@@ -317,6 +327,8 @@ pub struct Episode {
     pub gripper_opening_mm: Vec<f32>,
     /// u8 `[T, S]`.
     pub subtask_done: Vec<u8>,
+    /// f32 `[T, J + 1]`, only when `info.relabelled`: the expert's label for each step's state.
+    pub expert_actions: Option<Vec<f32>>,
 }
 
 impl Episode {
@@ -432,6 +444,9 @@ pub fn record_fumble_episode(
 /// when it wrote the tick's action, false to hand over (the expert acts this tick and after).
 pub type Lead<'a> = dyn FnMut(&World, &[u8], &mut [f32]) -> bool + 'a;
 
+/// The policy whose rollout [`record_relabelled_episode`] records: `(world, frame, action out)`.
+pub type Drive<'a> = dyn FnMut(&World, &[u8], &mut [f32]) + 'a;
+
 /// Record one episode in which `lead(world, frame, action)` acts for the first `lead_ticks`
 /// ticks or until it hands over (a decoy, a fumbler, or a policy being corrected: DAgger with
 /// the expert as the labeller) and the expert from there on, continuing from the lead's last
@@ -446,65 +461,145 @@ pub fn record_led_episode(
     lead_ticks: usize,
     lead: &mut Lead<'_>,
 ) -> Episode {
-    let mut world = World::new(cfg, task, derive_seed(seed, 2));
+    let mut rec = Recording::new(cfg, task, phrasing, seed, camera);
     let mut expert = Expert::new(task, derive_seed(seed, 3));
-    let (j, s) = (world.joint_count(), task.subtasks.len());
-    let max = crate::env::max_steps(task);
-    let dt_s = 1.0 / cfg.control.rate_hz.max(1) as f32;
-    let mut ep = Episode {
-        info: EpisodeInfo {
-            file: String::new(),
-            task: task.id(),
-            family: task.family.name().to_string(),
-            instruction: task.instruction(phrasing),
-            phrasing,
-            held_out: is_held_out(phrasing),
-            steps: 0,
-            success: false,
-            subtasks: s,
-            subtasks_done: 0,
-            seed,
-            detour_ticks: lead_ticks,
-        },
-        height: camera.height,
-        width: camera.width,
-        joints: j,
-        frames: Vec::with_capacity(camera.frame_len() * 80),
-        actions: Vec::new(),
-        joint_positions: Vec::new(),
-        gripper_opening_mm: Vec::new(),
-        subtask_done: Vec::new(),
-    };
-    let mut frame = vec![0u8; camera.frame_len()];
+    let j = rec.world.joint_count();
     let mut action = vec![0.0f32; j + 1];
     let mut led = 0;
-    while ep.info.steps < max && !world.success() {
-        camera.render(&world, &mut frame);
-        ep.frames.extend_from_slice(&frame);
-        ep.joint_positions
-            .extend_from_slice(world.joint_positions());
-        ep.gripper_opening_mm.push(world.gripper_opening_mm());
-        let t = ep.info.steps;
-        if led == t && t < lead_ticks && lead(&world, &frame, &mut action) {
+    while rec.observe() {
+        let t = rec.ep.info.steps;
+        if led == t && t < lead_ticks && lead(&rec.world, &rec.frame, &mut action) {
             led += 1;
         } else {
             if t == led && t > 0 {
                 expert.resume_from(&action[..j]);
             }
-            expert.act_into(&world, &mut action);
+            expert.act_into(&rec.world, &mut action);
         }
-        ep.actions.extend_from_slice(&action);
-        world.set_joint_targets(&action[..j]);
-        world.set_gripper_closed(crate::gripper_closes(action[j]));
-        world.step(dt_s);
+        rec.send(&action);
+    }
+    rec.ep.info.detour_ticks = led;
+    rec.finish()
+}
+
+/// Record one of a policy's rollouts relabelled by the expert (DAgger): each tick `drive(world,
+/// frame, action)` writes what the policy sends, the expert labels the state
+/// ([`Expert::label_into`], stepping from the command sent the tick before) and, with
+/// probability `expert_prob` per tick (drawn from the seed), the label is sent instead (the
+/// mixture policy of DAgger's β). The policy drives to the end, success or step budget; the
+/// episode's `expert_actions` are the labels and `actions` what was sent.
+pub fn record_relabelled_episode(
+    cfg: &DeviceConfig,
+    task: &Task,
+    phrasing: usize,
+    seed: u64,
+    camera: Camera,
+    expert_prob: f32,
+    drive: &mut Drive<'_>,
+) -> Episode {
+    let mut rec = Recording::new(cfg, task, phrasing, seed, camera);
+    let mut expert = Expert::new(task, derive_seed(seed, 3));
+    let mut coin = Rng::new(derive_seed(seed, 8));
+    let mut sent = rec.world.joint_positions().to_vec();
+    sent.push(0.0);
+    let mut label = sent.clone();
+    let mut labels = Vec::new();
+    let j = rec.world.joint_count();
+    while rec.observe() {
+        expert.label_into(&rec.world, &sent[..j], &mut label);
+        drive(&rec.world, &rec.frame, &mut sent);
+        if coin.chance(expert_prob) {
+            sent.copy_from_slice(&label);
+        }
+        labels.extend_from_slice(&label);
+        rec.send(&sent);
+    }
+    rec.ep.info.relabelled = true;
+    rec.ep.expert_actions = Some(labels);
+    rec.finish()
+}
+
+/// One episode being recorded: the world and what has been written of it so far.
+struct Recording {
+    world: World,
+    ep: Episode,
+    camera: Camera,
+    frame: Vec<u8>,
+    max_steps: usize,
+    dt_s: f32,
+}
+
+impl Recording {
+    fn new(cfg: &DeviceConfig, task: &Task, phrasing: usize, seed: u64, camera: Camera) -> Self {
+        let world = World::new(cfg, task, derive_seed(seed, 2));
+        let ep = Episode {
+            info: EpisodeInfo {
+                file: String::new(),
+                task: task.id(),
+                family: task.family.name().to_string(),
+                instruction: task.instruction(phrasing),
+                phrasing,
+                held_out: is_held_out(phrasing),
+                steps: 0,
+                success: false,
+                subtasks: task.subtasks.len(),
+                subtasks_done: 0,
+                seed,
+                detour_ticks: 0,
+                relabelled: false,
+            },
+            height: camera.height,
+            width: camera.width,
+            joints: world.joint_count(),
+            frames: Vec::with_capacity(camera.frame_len() * 80),
+            actions: Vec::new(),
+            joint_positions: Vec::new(),
+            gripper_opening_mm: Vec::new(),
+            subtask_done: Vec::new(),
+            expert_actions: None,
+        };
+        Recording {
+            world,
+            ep,
+            camera,
+            frame: vec![0u8; camera.frame_len()],
+            max_steps: crate::env::max_steps(task),
+            dt_s: 1.0 / cfg.control.rate_hz.max(1) as f32,
+        }
+    }
+
+    /// Render and record the next step's frame (`self.frame`) and measurements; false once the
+    /// task is done or the step budget spent.
+    fn observe(&mut self) -> bool {
+        if self.ep.info.steps >= self.max_steps || self.world.success() {
+            return false;
+        }
+        let (w, ep) = (&self.world, &mut self.ep);
+        self.camera.render(w, &mut self.frame);
+        ep.frames.extend_from_slice(&self.frame);
+        ep.joint_positions.extend_from_slice(w.joint_positions());
+        ep.gripper_opening_mm.push(w.gripper_opening_mm());
+        true
+    }
+
+    /// Send this step's action and advance the world one tick.
+    fn send(&mut self, action: &[f32]) {
+        let (w, ep) = (&mut self.world, &mut self.ep);
+        let j = w.joint_count();
+        ep.actions.extend_from_slice(action);
+        w.set_joint_targets(&action[..j]);
+        w.set_gripper_closed(crate::gripper_closes(action[j]));
+        w.step(self.dt_s);
         ep.subtask_done
-            .extend(world.subtask_flags().iter().map(|&d| u8::from(d)));
+            .extend(w.subtask_flags().iter().map(|&d| u8::from(d)));
         ep.info.steps += 1;
     }
-    ep.info.success = world.success();
-    ep.info.subtasks_done = world.subtasks_done();
-    ep.info.detour_ticks = led;
-    ep
+
+    fn finish(mut self) -> Episode {
+        self.ep.info.success = self.world.success();
+        self.ep.info.subtasks_done = self.world.subtasks_done();
+        self.ep
+    }
 }
 
 /// The task and phrasing of episode `i` of a recording with base seed `seed`.
@@ -638,7 +733,7 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
     let (j, s) = (ep.joints, ep.info.subtasks);
     let f32_bytes = |v: &[f32]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
     // (name, dtype, shape, bytes) in data order.
-    let tensors: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = vec![
+    let mut tensors: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = vec![
         ("actions", "F32", vec![t, j + 1], f32_bytes(&ep.actions)),
         (
             "gripper_opening_mm",
@@ -660,6 +755,13 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
         ),
         ("subtask_done", "U8", vec![t, s], ep.subtask_done.clone()),
     ];
+    if let Some(labels) = &ep.expert_actions {
+        // Among the f32 tensors, ahead of the u8 ones, so every f32 tensor stays 4-byte aligned.
+        tensors.insert(
+            1,
+            ("expert_actions", "F32", vec![t, j + 1], f32_bytes(labels)),
+        );
+    }
     let i = &ep.info;
     let mut meta: Vec<(&str, String)> = vec![
         ("family", i.family.clone()),
@@ -677,6 +779,14 @@ pub fn encode_episode(ep: &Episode) -> Vec<u8> {
     if i.detour_ticks > 0 {
         // Only when there is one, so files without detours stay byte-identical to older ones.
         meta.insert(1, ("detour_ticks", i.detour_ticks.to_string()));
+    }
+    if i.relabelled {
+        // Likewise only when relabelled; sorted between `phrasing` and `seed`.
+        let at = meta
+            .iter()
+            .position(|(k, _)| *k > "relabelled")
+            .unwrap_or(meta.len());
+        meta.insert(at, ("relabelled", "true".to_string()));
     }
     let mut header = String::from("{\"__metadata__\":{");
     for (k, (key, value)) in meta.iter().enumerate() {
@@ -883,6 +993,11 @@ fn decode(
         joint_positions: f32s(get("joint_positions", Dtype::F32, &[t, j])?),
         gripper_opening_mm: f32s(get("gripper_opening_mm", Dtype::F32, &[t])?),
         subtask_done: get("subtask_done", Dtype::U8, &[t, s])?,
+        expert_actions: if info.relabelled {
+            Some(f32s(get("expert_actions", Dtype::F32, &[t, j + 1])?))
+        } else {
+            None
+        },
         info,
         height: h,
         width: w,
@@ -924,6 +1039,10 @@ fn info_from_metadata(
         detour_ticks: match meta.get("detour_ticks") {
             None => 0,
             Some(_) => num("detour_ticks")? as usize,
+        },
+        relabelled: match meta.get("relabelled") {
+            None => false,
+            Some(_) => flag("relabelled")?,
         },
     })
 }
@@ -1217,5 +1336,142 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("not a safetensors file"), "{e}");
+    }
+
+    /// A relabelled episode of `task` (seed `seed`, 16×16 frames) driven by `driver`, and per
+    /// tick what the driver saw: (its target block held, gripper shut on nothing, in the push).
+    fn relabelled_by(
+        task: &Task,
+        seed: u64,
+        expert_prob: f32,
+        mut driver: Expert,
+    ) -> (Episode, Vec<(bool, bool)>) {
+        let cfg = crate::default_config();
+        let mut seen = Vec::new();
+        let ep = record_relabelled_episode(
+            &cfg,
+            task,
+            0,
+            seed,
+            Camera::new(16, 16),
+            expert_prob,
+            &mut |w, _, out| {
+                let k = w.subtasks_done().min(task.subtasks.len() - 1);
+                let held = w.carried().is_some() && w.carried() == w.target_block(k);
+                seen.push((held, w.gripper_shut() && w.carried().is_none()));
+                driver.act_into(w, out);
+            },
+        );
+        (ep, seen)
+    }
+
+    #[test]
+    fn the_expert_relabelling_its_own_rollout_gives_its_own_actions() {
+        for (i, family) in families().into_iter().enumerate() {
+            for n in 0..3u64 {
+                let seed = derive_seed(77, 10 * i as u64 + n);
+                let task = Task::sample(family, &mut Rng::new(seed));
+                let (ep, _) =
+                    relabelled_by(&task, seed, 0.5, Expert::new(&task, derive_seed(seed, 3)));
+                assert!(
+                    ep.info.relabelled && ep.info.success,
+                    "{family:?} {n}: {:?}",
+                    ep.info
+                );
+                let labels = ep.expert_actions.as_ref().unwrap();
+                assert_eq!(labels.len(), ep.actions.len());
+                assert_eq!(
+                    labels, &ep.actions,
+                    "{family:?} {n}: labels differ from what was sent"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn labels_reopen_a_gripper_shut_on_nothing_and_carry_a_block_another_driver_grasped() {
+        // (A labeller joining a push is `expert::tests::a_labeller_joining_mid_push_pushes_on`.)
+        let a = 4;
+        let (mut missed, mut held) = ([0, 0], [0, 0]);
+        for family in [TaskFamily::PickPlaceBin, TaskFamily::PickPlaceZone] {
+            for n in 0..6u64 {
+                let seed = derive_seed(91, n + 10 * family as u64);
+                let task = Task::sample(family, &mut Rng::new(seed));
+                // A fumbler closes beside the block: the labels say open wherever it is shut.
+                let fumbler = Expert::fumbler(&task, derive_seed(seed, 3), [0.065, 0.0]);
+                let (ep, seen) = relabelled_by(&task, seed, 0.0, fumbler);
+                let labels = ep.expert_actions.unwrap();
+                for (t, &(_, shut)) in seen.iter().enumerate() {
+                    if shut {
+                        missed[0] += 1;
+                        missed[1] += usize::from(labels[t * a + 3] == 0.0);
+                    }
+                }
+                // Another expert's style (its own aim and speed) grasps first; while it holds
+                // the block closed, the labels carry it (releasing only at the labeller's own
+                // drop spot, a few ticks).
+                let other = Expert::new(&task, derive_seed(seed ^ 0x5eed, 3));
+                let (ep, seen) = relabelled_by(&task, seed, 0.0, other);
+                let labels = ep.expert_actions.unwrap();
+                for (t, &(hold, _)) in seen.iter().enumerate() {
+                    if hold && ep.actions[t * a + 3] == 1.0 {
+                        held[0] += 1;
+                        held[1] += usize::from(labels[t * a + 3] == 1.0);
+                    }
+                }
+            }
+        }
+        assert!(
+            missed[0] > 20 && missed[1] == missed[0],
+            "shut on nothing {missed:?}"
+        );
+        assert!(
+            held[0] > 100 && held[1] * 10 >= held[0] * 9,
+            "held {held:?}"
+        );
+    }
+
+    #[test]
+    fn relabelled_episodes_read_back_with_their_labels() {
+        let cfg = crate::default_config();
+        let dir = tempfile::tempdir().unwrap();
+        let task = Task::sample(TaskFamily::Reach, &mut Rng::new(4));
+        let mut w = Writer::create(dir.path(), 3, Camera::new(16, 16)).unwrap();
+        let drive =
+            &mut |_: &World, _: &[u8], out: &mut [f32]| out.copy_from_slice(&[0.1, 0.2, 0.3, 0.0]);
+        let ep = record_relabelled_episode(&cfg, &task, 1, 4, Camera::new(16, 16), 0.0, drive);
+        assert!(ep.actions.chunks(4).all(|c| c == [0.1, 0.2, 0.3, 0.0]));
+        assert_ne!(ep.expert_actions.as_ref(), Some(&ep.actions));
+        w.write(ep.clone()).unwrap();
+        w.write(record_episode(&cfg, &task, 1, 4, Camera::new(16, 16), 0))
+            .unwrap();
+        w.finish().unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        let back = ds.load(0).unwrap();
+        assert_eq!(back.expert_actions, ep.expert_actions);
+        assert_eq!(
+            back.info,
+            EpisodeInfo {
+                file: "ep_00000.safetensors".into(),
+                ..ep.info
+            }
+        );
+        assert_eq!(ds.load(1).unwrap().expert_actions, None);
+        let text = std::fs::read_to_string(dir.path().join("index.json")).unwrap();
+        assert_eq!(text.matches("\"relabelled\": true").count(), 1, "{text}");
+        // An index that says relabelled over a file without labels is refused, naming the tensor.
+        let mut idx: Index = serde_json::from_str(&text).unwrap();
+        idx.episodes[1].relabelled = true;
+        let path = dir.path().join("index.json");
+        std::fs::write(&path, serde_json::to_string(&idx).unwrap()).unwrap();
+        let e = Dataset::open(dir.path())
+            .unwrap()
+            .load(1)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("ep_00001") && e.contains("expert_actions"),
+            "{e}"
+        );
     }
 }

@@ -116,6 +116,59 @@ impl Expert {
         self.current = vec![0.0; command.len()];
     }
 
+    /// The expert's label for a state someone else drove the arm into (DAgger): what it would
+    /// command now, stepping from `command` (the joint command just sent, rad) instead of its own
+    /// last one. Its phase is first brought in line with the world where the other driver did
+    /// what the expert would have done later: a block of its subtask already held is carried
+    /// (not dropped where it was picked, nor released away from the drop spot), and a gripper
+    /// already shut behind the block on the push line pushes. Call it every tick of the episode,
+    /// so the phase machine and its draws (aim, drop spot, pauses) advance as in a demonstration.
+    pub fn label_into(&mut self, world: &World, command: &[f32], out: &mut [f32]) {
+        self.resume_from(command);
+        let k = world.subtasks_done();
+        if k == self.subtask
+            && let (Some(sub), Some(bi)) = (self.task.subtasks.get(k), world.target_block(k))
+        {
+            self.phase = self.resync(world, sub.kind, bi);
+        }
+        self.act_into(world, out);
+    }
+
+    /// [`Expert::label_into`]'s phase for the world's state.
+    fn resync(&self, world: &World, kind: SubtaskKind, bi: usize) -> Phase {
+        let held = world.carried() == Some(bi);
+        match (kind, self.phase) {
+            // Close takes it from there as from its own grasp (with the pause it draws then).
+            (SubtaskKind::PickPlaceBin | SubtaskKind::PickPlaceZone(_), Phase::GoTo) if held => {
+                Phase::Close
+            }
+            (SubtaskKind::PickPlaceBin | SubtaskKind::PickPlaceZone(_), Phase::Release)
+                if held && dist(world.end_effector(), self.drop) >= ARRIVED_M =>
+            {
+                Phase::Carry
+            }
+            (SubtaskKind::Push(z), Phase::Approach)
+                if world.gripper_shut() && world.carried().is_none() =>
+            {
+                // Inside the corridor [`Expert::plan`]'s push keeps to: push on.
+                let block = world.blocks()[bi].pos;
+                let goal = world.zone(z).center;
+                let d = unit([goal[0] - block[0], goal[1] - block[1]]);
+                let r = BLOCK_RADIUS_M + TIP_RADIUS_M;
+                let ee = world.end_effector();
+                let e = [ee[0] - block[0] + d[0] * r, ee[1] - block[1] + d[1] * r];
+                let along = e[0] * d[0] + e[1] * d[1];
+                let lat = -e[0] * d[1] + e[1] * d[0];
+                if lat.abs() <= 0.025 && (-0.08..=BLOCK_RADIUS_M).contains(&along) {
+                    Phase::Push
+                } else {
+                    self.phase
+                }
+            }
+            _ => self.phase,
+        }
+    }
+
     /// The action for the world's current state: joint targets (rad) then gripper (1.0 close).
     pub fn act(&mut self, world: &World) -> Vec<f32> {
         let mut out = vec![0.0; world.joint_count() + 1];
@@ -525,5 +578,40 @@ mod tests {
             }
             assert!(ok * 100 >= 98 * n as usize, "{fam}: {ok}/{n}");
         }
+    }
+
+    #[test]
+    fn a_labeller_joining_mid_push_pushes_on() {
+        // The expert pushes; a labeller that never saw the episode joins once the block has moved
+        // under the closed gripper. Its first label only starts its phase machine (a push starts
+        // open); from its second it pushes on instead of opening to re-approach.
+        let cfg = crate::default_config();
+        let mut joined = 0;
+        for e in 0..8u64 {
+            let task = Task::sample(TaskFamily::Push, &mut Rng::new(e));
+            let mut w = World::new(&cfg, &task, e);
+            let bi = w.target_block(0).unwrap();
+            let start = w.blocks()[bi].pos;
+            let mut x = Expert::new(&task, e);
+            for _ in 0..crate::env::max_steps(&task) {
+                if dist(w.blocks()[bi].pos, start) > 0.02 && w.gripper_shut() {
+                    break;
+                }
+                let a = x.act(&w);
+                w.set_joint_targets(&a[..3]);
+                w.set_gripper_closed(crate::gripper_closes(a[3]));
+                w.step(0.05);
+            }
+            if w.success() || !w.gripper_shut() {
+                continue;
+            }
+            let mut label = [0.0f32; 4];
+            let mut late = Expert::new(&task, e + 100);
+            late.label_into(&w, w.joint_targets(), &mut label);
+            late.label_into(&w, w.joint_targets(), &mut label);
+            assert_eq!(label[3], 1.0, "episode {e}: the labeller opens mid-push");
+            joined += 1;
+        }
+        assert!(joined >= 6, "only {joined} of 8 episodes reached a push");
     }
 }

@@ -113,8 +113,11 @@ pub fn destination_rgb(kind: SubtaskKind) -> Option<[u8; 3]> {
 pub struct Episode {
     /// u8 `[T, 3, H, W]`.
     pub frames: Vec<u8>,
-    /// f32 `[T, A]`: joint targets (rad) then gripper (1.0 / 0.0).
+    /// f32 `[T, A]`: joint targets (rad) then gripper (1.0 / 0.0), as sent: the model's history.
     pub actions: Vec<f32>,
+    /// f32 `[T, A]` in a policy's rollout relabelled by the expert (the data set's
+    /// `expert_actions`, DAgger): what to imitate at each tick. `None`: the actions themselves.
+    pub expert_actions: Option<Vec<f32>>,
     /// f32 `[T, J]`: measured joint positions (rad) when each frame was taken. The first row is
     /// where the joint commands start from; all rows are the target of `LossWeights::joints_aux`.
     pub joints: Vec<f32>,
@@ -142,6 +145,12 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// What the actor imitates, `[T, A]`: the expert's labels of a relabelled rollout, else the
+    /// actions sent.
+    pub fn labels(&self) -> &[f32] {
+        self.expert_actions.as_deref().unwrap_or(&self.actions)
+    }
+
     /// Measured joint positions at the first tick (where the joint commands start from).
     pub fn start_joints(&self) -> &[f32] {
         &self.joints[..self.joints.len() / self.steps.max(1)]
@@ -227,6 +236,14 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
         if ep.actions.iter().any(|v| !v.is_finite()) {
             return Err(mismatch("actions contain NaN or Inf".into()));
         }
+        if let Some(labels) = &ep.expert_actions
+            && (labels.len() != t * a || labels.iter().any(|v| !v.is_finite()))
+        {
+            return Err(mismatch(format!(
+                "expert_actions must be {t}×{a} finite values, found {}",
+                labels.len()
+            )));
+        }
         let j = a - 1;
         if ep.joint_positions.len() != t * j || ep.joint_positions.iter().any(|v| !v.is_finite()) {
             return Err(mismatch(format!(
@@ -248,6 +265,7 @@ pub fn load_dataset(dir: &Path, spec: &ModelSpec) -> Result<Vec<Episode>, DataEr
             joints: ep.joint_positions,
             frames: ep.frames,
             actions: ep.actions,
+            expert_actions: ep.expert_actions,
             steps: t,
             instruction: entry.instruction.clone(),
             family: entry.family.clone(),
@@ -281,8 +299,9 @@ pub struct Batch {
     pub pixels: Vec<f32>,
     /// Actions `[B, T, A]` (what the action ring holds).
     pub actions: Vec<f32>,
-    /// Act-graph targets `[B, T, A]`: the joint command `H − 1` ticks later (clamped to the
-    /// episode's last tick; `H = action_horizon`), the gripper of the tick itself.
+    /// Act-graph targets `[B, T, A]` from [`Episode::labels`]: the joint command `H − 1` ticks
+    /// later (clamped to the episode's last tick; `H = action_horizon`), the gripper of the tick
+    /// itself.
     pub targets: Vec<f32>,
     /// Instruction embeddings `[B, D]`.
     pub q: Vec<f32>,
@@ -377,10 +396,11 @@ pub fn sample_batch(
                 .actions
                 .extend_from_slice(&ep.actions[i * a..(i + 1) * a]);
             let ahead = (i + horizon - 1).min(ep.steps - 1);
+            let labels = ep.labels();
             batch
                 .targets
-                .extend_from_slice(&ep.actions[ahead * a..ahead * a + a - 1]);
-            batch.targets.push(ep.actions[i * a + a - 1]);
+                .extend_from_slice(&labels[ahead * a..ahead * a + a - 1]);
+            batch.targets.push(labels[i * a + a - 1]);
             batch.target_xy.extend_from_slice(&ep.target_xy(i));
             batch
                 .dest_xy
@@ -541,6 +561,7 @@ pub fn synthetic_episodes(spec: &ModelSpec, n: usize, steps: usize, seed: u64) -
             Episode {
                 frames,
                 actions,
+                expert_actions: None,
                 joints,
                 steps,
                 instruction: if right {
@@ -607,6 +628,19 @@ mod tests {
         // H = 1: the target is the tick's own action.
         let b1 = sample_batch(&eps, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
         assert_eq!(b1.targets, b1.actions);
+        // A relabelled rollout: the history is what was sent, the targets the expert's labels.
+        let mut relabelled = eps.clone();
+        let labels: Vec<f32> = ep.actions.iter().map(|v| v + 10.0).collect();
+        relabelled[0].expert_actions = Some(labels.clone());
+        let b2 = sample_batch(&relabelled, &qs, &tiny_spec(), 1, 8, 1.0, &mut Rng::new(0));
+        assert_eq!(b2.actions, b1.actions);
+        for tau in 0..8 {
+            let i = tau.min(5);
+            assert_eq!(
+                &b2.targets[tau * a..(tau + 1) * a],
+                &labels[i * a..(i + 1) * a]
+            );
+        }
     }
 
     /// An episode of one (unused) frame with these block positions.
@@ -614,6 +648,7 @@ mod tests {
         Episode {
             frames: Vec::new(),
             actions: Vec::new(),
+            expert_actions: None,
             joints: Vec::new(),
             steps: 1,
             instruction: String::new(),

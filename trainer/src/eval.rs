@@ -8,7 +8,9 @@ use crate::model::DynaMind;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::ModelSpec;
 use dynamind_sim::camera::Camera;
-use dynamind_sim::dataset::{Detours, Index, Split, Writer, episode_plan, record_led_episode};
+use dynamind_sim::dataset::{
+    Detours, Index, Split, Writer, episode_plan, record_led_episode, record_relabelled_episode,
+};
 use dynamind_sim::env::Env;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{HELD_OUT_FROM, PHRASINGS, Task, TaskFamily};
@@ -230,6 +232,11 @@ pub fn evaluate(
 /// `leads.min_ticks..=max_ticks` ticks before the scripted expert takes over from where the
 /// policy left the arm: DAgger with the expert as the labeller, in the data set's detour format
 /// (the policy's ticks are `detour_ticks`, history for the trainer, never imitated).
+///
+/// With `relabel = Some(expert_prob)` a led episode is instead the policy's whole rollout, every
+/// tick labelled by the expert from the state the policy drove into (`relabelled`,
+/// `expert_actions`; [`record_relabelled_episode`]), the label sent instead of the policy's
+/// command with probability `expert_prob` per tick; `leads`' tick range is then unused.
 #[allow(clippy::too_many_arguments)]
 pub fn record_dagger(
     model: &DynaMind,
@@ -239,10 +246,16 @@ pub fn record_dagger(
     episodes: usize,
     seed: u64,
     leads: Detours,
+    relabel: Option<f32>,
     device: &Device,
 ) -> Result<Index, String> {
     let cfg = sim_arm_for(spec)?;
     leads.validate()?;
+    if let Some(p) = relabel
+        && !(0.0..=1.0).contains(&p)
+    {
+        return Err(format!("expert probability {p}: need 0 <= p <= 1"));
+    }
     let camera = Camera::new(
         usize::from(spec.image_height),
         usize::from(spec.image_width),
@@ -255,22 +268,30 @@ pub fn record_dagger(
         let ticks = leads.ticks(ep_seed);
         let q = [embed_instruction(&task.instruction(phrasing), d)];
         let mut stepper: Option<Stepper> = None;
-        let ep = record_led_episode(
-            &cfg,
-            &task,
-            phrasing,
-            ep_seed,
-            camera,
-            ticks,
-            &mut |w, img, out| {
-                let st = stepper.get_or_insert_with(|| {
-                    let start = [w.joint_positions().to_vec()];
-                    Stepper::new(model, spec, &q, &start, device, ep_seed)
-                });
-                out.copy_from_slice(&st.step(img, w.joint_positions())[0].command);
-                true
-            },
-        );
+        let mut drive = |w: &dynamind_sim::world::World, img: &[u8], out: &mut [f32]| {
+            let st = stepper.get_or_insert_with(|| {
+                let start = [w.joint_positions().to_vec()];
+                Stepper::new(model, spec, &q, &start, device, ep_seed)
+            });
+            out.copy_from_slice(&st.step(img, w.joint_positions())[0].command);
+        };
+        let ep = match relabel {
+            Some(p) if ticks > 0 => {
+                record_relabelled_episode(&cfg, &task, phrasing, ep_seed, camera, p, &mut drive)
+            }
+            _ => record_led_episode(
+                &cfg,
+                &task,
+                phrasing,
+                ep_seed,
+                camera,
+                ticks,
+                &mut |w, img, out| {
+                    drive(w, img, out);
+                    true
+                },
+            ),
+        };
         if let Some(t) = ep.actions.iter().position(|v| !v.is_finite()) {
             return Err(format!(
                 "episode {i} ({}): the policy sent a non-finite command at tick {}",
@@ -375,7 +396,8 @@ mod tests {
             min_ticks: 4,
             max_ticks: 4,
         };
-        let index = record_dagger(&model, &spec, dir.path(), &fams, 4, 9, leads, &dev).unwrap();
+        let index =
+            record_dagger(&model, &spec, dir.path(), &fams, 4, 9, leads, None, &dev).unwrap();
         let ds = dynamind_sim::dataset::Dataset::open(dir.path()).unwrap();
         let cfg = dynamind_sim::default_config();
         let camera = Camera::new(32, 32);
@@ -406,8 +428,96 @@ mod tests {
         let mut two = default_spec();
         two.joints = 2;
         let m2 = DynaMind::new(&two, &dev, 1);
-        let e = record_dagger(&m2, &two, dir.path(), &fams, 1, 9, leads, &dev).unwrap_err();
+        let e = record_dagger(&m2, &two, dir.path(), &fams, 1, 9, leads, None, &dev).unwrap_err();
         assert!(e.contains("joints"), "{e}");
+    }
+
+    #[test]
+    fn relabelled_dagger_episodes_are_the_policys_rollouts_with_the_experts_labels() {
+        let _serial = crate::serial_test();
+        let mut spec = tiny_spec();
+        spec.joints = 3;
+        let dev = Device::flex();
+        let model = DynaMind::new(&spec, &dev, 3);
+        let fams = [TaskFamily::Reach, TaskFamily::PickPlaceBin];
+        let all = Detours {
+            prob: 1.0,
+            min_ticks: 1,
+            max_ticks: 1,
+        };
+        let cfg = dynamind_sim::default_config();
+        let camera = Camera::new(32, 32);
+        let (policy, expert) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let index = record_dagger(
+            &model,
+            &spec,
+            policy.path(),
+            &fams,
+            2,
+            9,
+            all,
+            Some(0.0),
+            &dev,
+        )
+        .unwrap();
+        let ds = dynamind_sim::dataset::Dataset::open(policy.path()).unwrap();
+        for (i, info) in index.episodes.iter().enumerate() {
+            assert!(info.relabelled && info.detour_ticks == 0, "{info:?}");
+            // Every action sent is the policy's closed-loop command on that very world, to the end.
+            let (task, phrasing, s) = episode_plan(&fams, i, 9, Split::Train);
+            assert_eq!(
+                info.steps,
+                dynamind_sim::env::max_steps(&task),
+                "untrained: no success"
+            );
+            let mut env = Env::new(&cfg, &task, derive_seed(s, 2), camera);
+            let q = [embed_instruction(&task.instruction(phrasing), 16)];
+            let start = [env.world().joint_positions().to_vec()];
+            let mut st = Stepper::new(&model, &spec, &q, &start, &dev, s);
+            let ep = ds.load(i).unwrap();
+            let mut img = vec![0u8; 3 * 32 * 32];
+            for t in 0..ep.steps() {
+                env.observe(&mut img);
+                let cmd = st.step(&img, env.world().joint_positions())[0]
+                    .command
+                    .clone();
+                assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
+                env.step(&cmd).unwrap();
+            }
+            assert_ne!(ep.expert_actions.as_ref(), Some(&ep.actions));
+        }
+        // β = 1: the expert's labels are what is sent, and the expert succeeds.
+        let index = record_dagger(
+            &model,
+            &spec,
+            expert.path(),
+            &fams,
+            2,
+            9,
+            all,
+            Some(1.0),
+            &dev,
+        )
+        .unwrap();
+        let ds = dynamind_sim::dataset::Dataset::open(expert.path()).unwrap();
+        for (i, info) in index.episodes.iter().enumerate() {
+            let ep = ds.load(i).unwrap();
+            assert!(info.relabelled && info.success, "{info:?}");
+            assert_eq!(ep.expert_actions.as_ref(), Some(&ep.actions));
+        }
+        let e = record_dagger(
+            &model,
+            &spec,
+            expert.path(),
+            &fams,
+            1,
+            9,
+            all,
+            Some(1.5),
+            &dev,
+        )
+        .unwrap_err();
+        assert!(e.contains("1.5"), "{e}");
     }
 
     #[test]

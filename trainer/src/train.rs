@@ -1072,6 +1072,27 @@ impl Trainer {
         Ok(())
     }
 
+    /// [`Trainer::load_pretrained`] from a pre-training on another data set, e.g. the
+    /// demonstrations that a DAgger set extends: `key`'s data fields (`data`, `episodes`,
+    /// `frames`) are taken from `dir`'s key, every other field must still match. Returns that
+    /// key, which is what this run's pre-training now is.
+    pub fn load_pretrained_on_other_data(
+        &mut self,
+        dir: &Path,
+        key: &PretrainKey,
+    ) -> Result<PretrainKey, FileError> {
+        let key_file = dir.join(PRETRAINED_KEY_FILE);
+        let theirs: PretrainKey = read_json(&key_file)?;
+        let ours = PretrainKey {
+            data: theirs.data,
+            episodes: theirs.episodes,
+            frames: theirs.frames,
+            ..key.clone()
+        };
+        self.load_pretrained(dir, &ours)?;
+        Ok(ours)
+    }
+
     /// With `encoder_frozen`, build the embedding table of every frame of `episodes` (each with
     /// its episode's instruction) from the encoder as it is now; [`Trainer::step`] does this at
     /// its first call if it has not been done. Without it, does nothing.
@@ -1849,11 +1870,35 @@ mod tests {
             "{msg}"
         );
         let none = tempfile::tempdir().unwrap();
-        let msg = Trainer::new(cfg, &eps)
+        let msg = Trainer::new(cfg.clone(), &eps)
             .load_pretrained(none.path(), &key)
             .unwrap_err()
             .to_string();
         assert!(msg.contains("was the run pre-trained?"), "{msg}");
+
+        // Another data set (a DAgger set extending these demonstrations, say) is refused by
+        // the plain load and taken by the other-data load, which keeps the source's data fields;
+        // the encoder it loads is the source's, and another seed is still refused.
+        let more = synthetic_episodes(&cfg.spec, 9, 16, 1);
+        let key9 = PretrainKey::new(&cfg, "synthetic,dagger", &more);
+        let msg = Trainer::new(cfg.clone(), &more)
+            .load_pretrained(dir.path(), &key9)
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("`data` is \"synthetic\" there"), "{msg}");
+        let mut extended = Trainer::new(cfg.clone(), &more);
+        let kept = extended
+            .load_pretrained_on_other_data(dir.path(), &key9)
+            .unwrap();
+        assert_eq!(kept, key);
+        let mut fresh = Trainer::new(cfg.clone(), &eps);
+        fresh.load_pretrained(dir.path(), &key).unwrap();
+        assert_eq!(probe(&extended, &eps), probe(&fresh, &eps));
+        let msg = Trainer::new(other.clone(), &more)
+            .load_pretrained_on_other_data(dir.path(), &PretrainKey::new(&other, "x", &more))
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("`seed` is 7 there but 8 here"), "{msg}");
     }
 
     #[test]

@@ -214,6 +214,77 @@ fn fit_writes_the_contract_files_and_eval_reports() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(want), "{flag} {value}: {err}");
     }
+
+    // Classic DAgger: the policy drives whole episodes and the expert labels every tick; `fit`
+    // trains on the demonstrations and the relabelled rollouts together.
+    let relabelled = tmp.path().join("relabelled");
+    let dagger_args = [
+        "dagger",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--families",
+        "reach",
+    ];
+    let text = run_ok(
+        bin()
+            .args(dagger_args)
+            .args(["--lead-prob", "1", "--relabel", "--run"])
+            .arg(&run)
+            .arg("--out")
+            .arg(&relabelled),
+    );
+    assert!(
+        text.contains("recorded 2 episodes (2 started by the policy"),
+        "{text}"
+    );
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(relabelled.join("index.json")).unwrap())
+            .unwrap();
+    for ep in index["episodes"].as_array().unwrap() {
+        assert!(
+            ep["relabelled"] == true && ep.get("detour_ticks").is_none(),
+            "{ep}"
+        );
+    }
+    let both = tmp.path().join("both");
+    let text = run_ok(
+        bin()
+            .args(["fit", "--data"])
+            .arg(format!("{},{}", data.display(), relabelled.display()))
+            .arg("--out")
+            .arg(&both)
+            .args(["--steps", "2", "--seed", "0", "--config"])
+            .arg(&conf),
+    );
+    assert!(text.contains("data: 6 episodes"), "{text}");
+    for (args, want) in [
+        (
+            &["--relabel", "--lead-ticks", "2,2"][..],
+            "--lead-ticks: a relabelled episode",
+        ),
+        (&["--expert-prob", "0.5"][..], "--relabel"),
+        (
+            &["--relabel", "--expert-prob", "2"][..],
+            "expert probability 2",
+        ),
+    ] {
+        let out = bin()
+            .args(dagger_args)
+            .args(args)
+            .arg("--run")
+            .arg(&run)
+            .arg("--out")
+            .arg(tmp.path().join("refused"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(want),
+            "{args:?}: {err}"
+        );
+    }
 }
 
 #[test]
@@ -263,6 +334,17 @@ fn bad_input_is_refused_with_a_reason() {
         "{err}"
     );
     assert!(!tmp.path().join("r").exists());
+    let out = bin()
+        .args(["fit", "--data", "x", "--out"])
+        .arg(tmp.path().join("r"))
+        .arg("--pretrained-on-other-data")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--pretrained-from"),
+        "{err}"
+    );
 
     let out = bin()
         .args(["eval", "--run"])

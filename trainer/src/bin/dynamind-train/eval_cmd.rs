@@ -55,9 +55,20 @@ pub struct DaggerArgs {
     /// others are plain expert demonstrations.
     #[arg(long, default_value_t = 0.5)]
     lead_prob: f32,
-    /// Policy ticks before the take-over, `MIN,MAX` (drawn uniformly per episode).
-    #[arg(long, value_delimiter = ',', default_values_t = [3, 12])]
+    /// Policy ticks before the take-over, `MIN,MAX` (drawn uniformly per episode) [default:
+    /// 3,12]; not with --relabel.
+    #[arg(long, value_delimiter = ',')]
     lead_ticks: Vec<usize>,
+    /// Classic DAgger: the policy drives each led episode to its end (no take-over) and the
+    /// expert labels every tick from the state the policy drove into (the data set's
+    /// `relabelled` episodes and their `expert_actions`); `fit` imitates the labels and feeds
+    /// what was sent as history.
+    #[arg(long)]
+    relabel: bool,
+    /// With --relabel: per tick, the probability that the expert's label is sent instead of the
+    /// policy's command (DAgger's β). 0: the policy alone drives.
+    #[arg(long, requires = "relabel")]
+    expert_prob: Option<f32>,
 }
 
 /// The families named by `--families` (all when empty).
@@ -77,18 +88,32 @@ fn parse_families(names: &[String]) -> anyhow::Result<Vec<TaskFamily>> {
 /// Run `dagger`.
 pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
-    let leads = Detours::from_flags(a.lead_prob, &a.lead_ticks)
+    anyhow::ensure!(
+        !a.relabel || a.lead_ticks.is_empty(),
+        "--lead-ticks: a relabelled episode has no take-over (the policy drives it to the end)"
+    );
+    let ticks = if a.lead_ticks.is_empty() {
+        &[3, 12][..]
+    } else {
+        &a.lead_ticks
+    };
+    let leads = Detours::from_flags(a.lead_prob, ticks)
         .map_err(|e| anyhow::anyhow!("--lead-prob/--lead-ticks: {e}"))?;
+    let relabel = a.relabel.then(|| a.expert_prob.unwrap_or(0.0));
     let families = parse_families(&a.families)?;
     let spec = read_spec(&a.run.join(SPEC_FILE))?;
     let device = Device::flex();
     let model = load_model(&spec, &a.run.join(MODEL_FILE), &device)?;
     let t0 = std::time::Instant::now();
     let index = record_dagger(
-        &model, &spec, &a.out, &families, a.episodes, a.seed, leads, &device,
+        &model, &spec, &a.out, &families, a.episodes, a.seed, leads, relabel, &device,
     )
     .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
-    let led = index.episodes.iter().filter(|e| e.detour_ticks > 0).count();
+    let led = index
+        .episodes
+        .iter()
+        .filter(|e| e.detour_ticks > 0 || e.relabelled)
+        .count();
     let steps: usize = index.episodes.iter().map(|e| e.steps).sum();
     println!(
         "recorded {} episodes ({led} started by the policy, {} successful, {steps} steps) into {} in {:.0} s",

@@ -61,9 +61,11 @@ enum ReduceArg {
 /// Flags of `fit`.
 #[derive(Args, Debug)]
 pub struct FitArgs {
-    /// Demonstration data set directory (written by `dynamind-sim record`).
-    #[arg(long)]
-    data: PathBuf,
+    /// Demonstration data set directory (written by `dynamind-sim record` or `dynamind-train
+    /// dagger`); several, comma-separated or repeated, train on their episodes together, in order
+    /// (DAgger's aggregate: the demonstrations and each round's relabelled rollouts).
+    #[arg(long, required = true, value_delimiter = ',')]
+    data: Vec<PathBuf>,
     /// Run directory to create (or to continue with --resume).
     #[arg(long)]
     out: PathBuf,
@@ -207,7 +209,7 @@ pub struct FitArgs {
     /// Trained ticks per segment (0 = every tick).
     #[arg(long)]
     actor_ticks: Option<usize>,
-    /// Use at most this many episodes of the data set.
+    /// Use at most this many episodes of the data sets (the first ones, in --data order).
     #[arg(long)]
     max_episodes: Option<usize>,
     /// Continue from OUT/checkpoint (same configuration; only --steps may change).
@@ -219,6 +221,12 @@ pub struct FitArgs {
     /// had pre-trained itself.
     #[arg(long, value_name = "DIR")]
     pretrained_from: Option<PathBuf>,
+    /// With --pretrained-from: that pre-training may have used other data (e.g. the
+    /// demonstrations a DAgger set extends); every other field of its key must still match, and
+    /// this run's `pretrained.json` is that key. The run is then not what pre-training on its own
+    /// data would give.
+    #[arg(long, requires = "pretrained_from")]
+    pretrained_on_other_data: bool,
 }
 
 /// A training configuration file (`--config`, or a run's `config.json`).
@@ -381,15 +389,24 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
             }
         );
     }
-    let mut episodes = load_dataset(&a.data, &cfg.spec)?;
+    let mut episodes = Vec::new();
+    for dir in &a.data {
+        episodes.extend(load_dataset(dir, &cfg.spec)?);
+    }
     if let Some(n) = a.max_episodes {
         episodes.truncate(n.max(1));
     }
     let frames: usize = episodes.iter().map(|e| e.steps).sum();
+    let data = a
+        .data
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join(",");
     eprintln!(
         "data: {} episodes, {frames} frames from {}; model {:?}/{:?}, D={}, C={}, K={}, L={}",
         episodes.len(),
-        a.data.display(),
+        data,
         cfg.spec.variant,
         cfg.spec.weighting,
         cfg.spec.embed_dim,
@@ -397,7 +414,7 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         cfg.spec.max_windows,
         cfg.spec.context
     );
-    let pretrain_key = PretrainKey::new(&cfg, &a.data.display().to_string(), &episodes);
+    let mut pretrain_key = PretrainKey::new(&cfg, &data, &episodes);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let ckpt = a.out.join(CHECKPOINT_DIR);
     let csv_path = a.out.join(CSV_FILE);
@@ -418,7 +435,11 @@ pub fn fit(a: FitArgs) -> anyhow::Result<()> {
         let mut tr = Trainer::new(cfg.clone(), &episodes);
         if let Some(from) = &a.pretrained_from {
             // Before any file of the new run is written: a refused key leaves no run files behind.
-            tr.load_pretrained(from, &pretrain_key)?;
+            if a.pretrained_on_other_data {
+                pretrain_key = tr.load_pretrained_on_other_data(from, &pretrain_key)?;
+            } else {
+                tr.load_pretrained(from, &pretrain_key)?;
+            }
         }
         (tr, Vec::new())
     };
