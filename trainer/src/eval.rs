@@ -399,8 +399,6 @@ mod tests {
         let index =
             record_dagger(&model, &spec, dir.path(), &fams, 4, 9, leads, None, &dev).unwrap();
         let ds = dynamind_sim::dataset::Dataset::open(dir.path()).unwrap();
-        let cfg = dynamind_sim::default_config();
-        let camera = Camera::new(32, 32);
         for (i, info) in index.episodes.iter().enumerate() {
             assert_eq!(info.detour_ticks, 4, "{info:?}");
             assert!(
@@ -408,28 +406,42 @@ mod tests {
                 "the expert finishes what the policy started: {info:?}"
             );
             // The first 4 actions are the policy's closed-loop commands on that very world.
-            let (task, phrasing, s) = episode_plan(&fams, i, 9, Split::Train);
-            let mut env = Env::new(&cfg, &task, derive_seed(s, 2), camera);
-            let q = [embed_instruction(&task.instruction(phrasing), 16)];
-            let start = [env.world().joint_positions().to_vec()];
-            let mut st = Stepper::new(&model, &spec, &q, &start, &dev, s);
-            let ep = ds.load(i).unwrap();
-            let mut img = vec![0u8; 3 * 32 * 32];
-            for t in 0..4 {
-                env.observe(&mut img);
-                assert_eq!(ep.frame(t), &img[..], "episode {i} tick {t}");
-                let cmd = st.step(&img, env.world().joint_positions())[0]
-                    .command
-                    .clone();
-                assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
-                env.step(&cmd).unwrap();
-            }
+            assert_policy_sent(&model, &spec, &fams, i, &ds.load(i).unwrap(), 4);
         }
         let mut two = default_spec();
         two.joints = 2;
         let m2 = DynaMind::new(&two, &dev, 1);
         let e = record_dagger(&m2, &two, dir.path(), &fams, 1, 9, leads, None, &dev).unwrap_err();
         assert!(e.contains("joints"), "{e}");
+    }
+
+    /// Episode `i` of a 32×32 DAgger set of `fams` with seed 9: its first `ticks` frames and
+    /// actions are what `model` saw and sent driving that episode's world closed loop.
+    fn assert_policy_sent(
+        model: &DynaMind,
+        spec: &ModelSpec,
+        fams: &[TaskFamily],
+        i: usize,
+        ep: &dynamind_sim::dataset::Episode,
+        ticks: usize,
+    ) {
+        let dev = Device::flex();
+        let cfg = dynamind_sim::default_config();
+        let (task, phrasing, s) = episode_plan(fams, i, 9, Split::Train);
+        let mut env = Env::new(&cfg, &task, derive_seed(s, 2), Camera::new(32, 32));
+        let q = [embed_instruction(&task.instruction(phrasing), 16)];
+        let start = [env.world().joint_positions().to_vec()];
+        let mut st = Stepper::new(model, spec, &q, &start, &dev, s);
+        let mut img = vec![0u8; 3 * 32 * 32];
+        for t in 0..ticks {
+            env.observe(&mut img);
+            assert_eq!(ep.frame(t), &img[..], "episode {i} tick {t}");
+            let cmd = st.step(&img, env.world().joint_positions())[0]
+                .command
+                .clone();
+            assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
+            env.step(&cmd).unwrap();
+        }
     }
 
     #[test]
@@ -445,78 +457,41 @@ mod tests {
             min_ticks: 1,
             max_ticks: 1,
         };
-        let cfg = dynamind_sim::default_config();
-        let camera = Camera::new(32, 32);
-        let (policy, expert) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-        let index = record_dagger(
-            &model,
-            &spec,
-            policy.path(),
-            &fams,
-            2,
-            9,
-            all,
-            Some(0.0),
-            &dev,
-        )
-        .unwrap();
-        let ds = dynamind_sim::dataset::Dataset::open(policy.path()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let record = |n: usize, beta: f32| {
+            record_dagger(
+                &model,
+                &spec,
+                dir.path(),
+                &fams,
+                n,
+                9,
+                all,
+                Some(beta),
+                &dev,
+            )
+        };
+        let index = record(2, 0.0).unwrap();
+        let ds = dynamind_sim::dataset::Dataset::open(dir.path()).unwrap();
         for (i, info) in index.episodes.iter().enumerate() {
             assert!(info.relabelled && info.detour_ticks == 0, "{info:?}");
-            // Every action sent is the policy's closed-loop command on that very world, to the end.
-            let (task, phrasing, s) = episode_plan(&fams, i, 9, Split::Train);
-            assert_eq!(
-                info.steps,
-                dynamind_sim::env::max_steps(&task),
-                "untrained: no success"
-            );
-            let mut env = Env::new(&cfg, &task, derive_seed(s, 2), camera);
-            let q = [embed_instruction(&task.instruction(phrasing), 16)];
-            let start = [env.world().joint_positions().to_vec()];
-            let mut st = Stepper::new(&model, &spec, &q, &start, &dev, s);
+            // Every action sent is the policy's closed-loop command on that very world, to the
+            // step budget (untrained, it never succeeds); the labels are the expert's.
+            let (task, _, _) = episode_plan(&fams, i, 9, Split::Train);
+            assert_eq!(info.steps, dynamind_sim::env::max_steps(&task));
             let ep = ds.load(i).unwrap();
-            let mut img = vec![0u8; 3 * 32 * 32];
-            for t in 0..ep.steps() {
-                env.observe(&mut img);
-                let cmd = st.step(&img, env.world().joint_positions())[0]
-                    .command
-                    .clone();
-                assert_eq!(ep.action(t), &cmd[..], "episode {i} tick {t}");
-                env.step(&cmd).unwrap();
-            }
+            assert_policy_sent(&model, &spec, &fams, i, &ep, ep.steps());
             assert_ne!(ep.expert_actions.as_ref(), Some(&ep.actions));
         }
         // β = 1: the expert's labels are what is sent, and the expert succeeds.
-        let index = record_dagger(
-            &model,
-            &spec,
-            expert.path(),
-            &fams,
-            2,
-            9,
-            all,
-            Some(1.0),
-            &dev,
-        )
-        .unwrap();
-        let ds = dynamind_sim::dataset::Dataset::open(expert.path()).unwrap();
+        let index = record(2, 1.0).unwrap();
+        let ds = dynamind_sim::dataset::Dataset::open(dir.path()).unwrap();
         for (i, info) in index.episodes.iter().enumerate() {
             let ep = ds.load(i).unwrap();
             assert!(info.relabelled && info.success, "{info:?}");
             assert_eq!(ep.expert_actions.as_ref(), Some(&ep.actions));
         }
-        let e = record_dagger(
-            &model,
-            &spec,
-            expert.path(),
-            &fams,
-            1,
-            9,
-            all,
-            Some(1.5),
-            &dev,
-        )
-        .unwrap_err();
+        let e = record(1, 1.5).unwrap_err();
         assert!(e.contains("1.5"), "{e}");
     }
 
