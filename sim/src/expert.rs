@@ -63,6 +63,23 @@ pub struct Expert {
 
 const ARRIVED_M: f32 = 0.012;
 
+/// Where `ee` is relative to the contact point behind a block at `block` pushed toward `goal`:
+/// `(along, across)` the block → goal line, m (along < 0: behind the contact point).
+pub fn push_offset(block: [f32; 2], goal: [f32; 2], ee: [f32; 2]) -> (f32, f32) {
+    let d = unit([goal[0] - block[0], goal[1] - block[1]]);
+    let nrm = [-d[1], d[0]];
+    let r = BLOCK_RADIUS_M + TIP_RADIUS_M;
+    let contact = [block[0] - d[0] * r, block[1] - d[1] * r];
+    let e = [ee[0] - contact[0], ee[1] - contact[1]];
+    (e[0] * d[0] + e[1] * d[1], e[0] * nrm[0] + e[1] * nrm[1])
+}
+
+/// Whether a push at [`push_offset`] `(along, across)` is one the expert keeps pushing: at most
+/// 2.5 cm across the line and 8 cm behind the contact point; beyond, it opens and re-approaches.
+pub fn on_push_line(along: f32, across: f32) -> bool {
+    across.abs() <= 0.025 && along >= -0.08
+}
+
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
@@ -150,16 +167,13 @@ impl Expert {
             (SubtaskKind::Push(z), Phase::Approach)
                 if world.gripper_shut() && world.carried().is_none() =>
             {
-                // Inside the corridor [`Expert::plan`]'s push keeps to: push on.
-                let block = world.blocks()[bi].pos;
-                let goal = world.zone(z).center;
-                let d = unit([goal[0] - block[0], goal[1] - block[1]]);
-                let r = BLOCK_RADIUS_M + TIP_RADIUS_M;
-                let ee = world.end_effector();
-                let e = [ee[0] - block[0] + d[0] * r, ee[1] - block[1] + d[1] * r];
-                let along = e[0] * d[0] + e[1] * d[1];
-                let lat = -e[0] * d[1] + e[1] * d[0];
-                if lat.abs() <= 0.025 && (-0.08..=BLOCK_RADIUS_M).contains(&along) {
+                // Where [`Expert::plan`]'s push keeps on (and not past the block): push on.
+                let (along, lat) = push_offset(
+                    world.blocks()[bi].pos,
+                    world.zone(z).center,
+                    world.end_effector(),
+                );
+                if on_push_line(along, lat) && along <= BLOCK_RADIUS_M {
                     Phase::Push
                 } else {
                     self.phase
@@ -342,7 +356,6 @@ impl Expert {
             SubtaskKind::Push(z) => {
                 let goal = world.zone(z).center;
                 let d = unit([goal[0] - block[0], goal[1] - block[1]]);
-                let nrm = [-d[1], d[0]];
                 let pre = [
                     block[0] - d[0] * PUSH_STANDOFF_M,
                     block[1] - d[1] * PUSH_STANDOFF_M,
@@ -380,10 +393,8 @@ impl Expert {
                             return (pre, true, Move::Hold);
                         }
                         Phase::Push => {
-                            let e = [ee[0] - contact[0], ee[1] - contact[1]];
-                            let along = e[0] * d[0] + e[1] * d[1];
-                            let lat = e[0] * nrm[0] + e[1] * nrm[1];
-                            if lat.abs() > 0.025 || along < -0.08 || world.carried().is_some() {
+                            let (along, lat) = push_offset(block, goal, ee);
+                            if !on_push_line(along, lat) || world.carried().is_some() {
                                 self.phase = Phase::Approach;
                                 return hold;
                             }

@@ -10,8 +10,8 @@
 use burn::tensor::Device;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::dataset::{Split, episode_plan, record_relabelled_episode};
+use dynamind_sim::expert::{on_push_line, push_offset};
 use dynamind_sim::tasks::{SubtaskKind, TaskFamily};
-use dynamind_sim::world::{BLOCK_RADIUS_M, TIP_RADIUS_M, unit};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::files::{load_model, read_spec};
 use dynamind_trainer::infer::Stepper;
@@ -70,13 +70,7 @@ fn main() -> anyhow::Result<()> {
                     ((b[0] - block[0]).powi(2) + (b[1] - block[1]).powi(2)).sqrt() > 1e-4
                 });
                 last_block = Some(block);
-                let goal = w.zone(z).center;
-                let d = unit([goal[0] - block[0], goal[1] - block[1]]);
-                let r = BLOCK_RADIUS_M + TIP_RADIUS_M;
-                let ee = w.end_effector();
-                let e = [ee[0] - block[0] + d[0] * r, ee[1] - block[1] + d[1] * r];
-                let along = e[0] * d[0] + e[1] * d[1];
-                let lat = -e[0] * d[1] + e[1] * d[0];
+                let (along, lat) = push_offset(block, w.zone(z).center, w.end_effector());
                 ticks.push((w.gripper_shut() && moved, along, lat));
             },
         );
@@ -107,10 +101,7 @@ fn main() -> anyhow::Result<()> {
         q(&alongs, 0.5),
         q(&alongs, 0.75)
     );
-    let inside = off
-        .iter()
-        .filter(|o| o.1 <= 0.025 && (-0.08..=BLOCK_RADIUS_M).contains(&o.0))
-        .count();
+    let inside = off.iter().filter(|o| on_push_line(o.0, o.1)).count();
     println!("labelled open inside the expert's corridor: {inside}");
     Ok(())
 }
