@@ -14,12 +14,11 @@
 //! [REOPEN]`
 
 use burn::tensor::Device;
-use dynamind_sim::camera::Camera;
 use dynamind_sim::env::Env;
 use dynamind_sim::tasks::TaskFamily;
 use dynamind_trainer::data::embed_instruction;
-use dynamind_trainer::eval::{eval_episode, run_episodes};
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::eval::{camera_for, eval_episode, run_episodes};
+use dynamind_trainer::files::load_run;
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -37,17 +36,13 @@ fn main() -> anyhow::Result<()> {
         reopen == 0 || fam != TaskFamily::Push,
         "REOPEN is for pick-and-place: push shuts the gripper on nothing on purpose"
     );
-    let spec = read_spec(&run.join("spec.json"))?;
     let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let (spec, model) = load_run(&run, &dev)?;
     let cfg = dynamind_sim::default_config();
     // `eval --seed 1000`'s worlds and its seed for the random weightings.
     let seed = 1000u64;
     let fi = TaskFamily::ALL.iter().position(|&f| f == fam).unwrap_or(0) as u64;
-    let camera = Camera::new(
-        usize::from(spec.image_height),
-        usize::from(spec.image_width),
-    );
+    let camera = camera_for(&spec);
     let (mut envs, mut qs) = (Vec::new(), Vec::new());
     for i in 0..n {
         let ep = eval_episode(&cfg, fam, i, seed, false, camera);

@@ -10,7 +10,7 @@
 
 use burn::tensor::Device;
 use dynamind_trainer::data::{embed_instruction, load_dataset};
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::files::load_run;
 use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
@@ -18,7 +18,8 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     anyhow::ensure!(args.len() >= 3, "usage: RUN DATA FAMILY [EPISODES]");
     let run = PathBuf::from(&args[0]);
-    let spec = read_spec(&run.join("spec.json"))?;
+    let dev = Device::flex();
+    let (spec, model) = load_run(&run, &dev)?;
     let n: usize = args.get(3).map_or(Ok(50), |s| s.parse())?;
     let no_history = args.get(4).is_some_and(|s| s == "no-history");
     let eps: Vec<_> = load_dataset(std::path::Path::new(&args[1]), &spec)?
@@ -26,8 +27,6 @@ fn main() -> anyhow::Result<()> {
         .filter(|e| e.family == args[2])
         .take(n)
         .collect();
-    let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
     let a = spec.action_dim();
     let j = a - 1;
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);

@@ -8,12 +8,12 @@
 //! `cargo run --release -p dynamind-trainer --example relabel_probe -- RUN EPISODES SEED`
 
 use burn::tensor::Device;
-use dynamind_sim::camera::Camera;
 use dynamind_sim::dataset::{Split, episode_plan, record_relabelled_episode};
 use dynamind_sim::expert::{on_push_line, push_offset};
 use dynamind_sim::tasks::{SubtaskKind, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::eval::camera_for;
+use dynamind_trainer::files::load_run;
 use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
@@ -23,14 +23,10 @@ fn main() -> anyhow::Result<()> {
     let run = PathBuf::from(&args[0]);
     let n: usize = args[1].parse()?;
     let seed: u64 = args[2].parse()?;
-    let spec = read_spec(&run.join("spec.json"))?;
     let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let (spec, model) = load_run(&run, &dev)?;
     let cfg = dynamind_sim::default_config();
-    let camera = Camera::new(
-        usize::from(spec.image_height),
-        usize::from(spec.image_width),
-    );
+    let camera = camera_for(&spec);
     let (mut pushing, mut agree) = (0usize, 0usize);
     let mut off: Vec<(f32, f32)> = Vec::new();
     for i in 0..n {

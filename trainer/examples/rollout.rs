@@ -24,7 +24,7 @@ use dynamind_sim::rng::derive_seed;
 use dynamind_sim::tasks::{SubtaskKind, Task, TaskFamily, Zone};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::eval::{EvalEpisode, eval_episode};
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::files::load_run;
 use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
 
@@ -34,9 +34,8 @@ fn main() -> anyhow::Result<()> {
     let fam: TaskFamily = args[1].parse()?;
     let n: usize = args.get(2).map_or(Ok(2), |s| s.parse())?;
     let every: usize = args.get(3).map_or(Ok(5), |s| s.parse())?;
-    let spec = read_spec(&run.join("spec.json"))?;
     let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let (spec, model) = load_run(&run, &dev)?;
     let cfg = dynamind_sim::default_config();
     let px = 3 * 64 * 64;
     // [succeeded?][tick range] → (ticks, |policy step|, |expert step|, cosine, stalls)

@@ -12,7 +12,7 @@
 
 use burn::tensor::Device;
 use dynamind_trainer::data::{embed_instruction, load_dataset};
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::files::load_run;
 use dynamind_trainer::losses::{host, tensor};
 use std::path::{Path, PathBuf};
 
@@ -25,9 +25,8 @@ fn main() -> anyhow::Result<()> {
     let run = PathBuf::from(&args[0]);
     let n: usize = args.get(2).map_or(Ok(3), |s| s.parse())?;
     let out = PathBuf::from(args.get(3).map_or("scores", String::as_str));
-    let spec = read_spec(&run.join("spec.json"))?;
     let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let (spec, model) = load_run(&run, &dev)?;
     let eps = load_dataset(Path::new(&args[1]), &spec)?;
     let (d, a) = (usize::from(spec.embed_dim), spec.action_dim());
     let (h, w) = (

@@ -5,14 +5,13 @@
 //! `cargo run --release -p dynamind-trainer --example train_worlds -- RUN DATA FAMILY [EPISODES]`
 
 use burn::tensor::Device;
-use dynamind_sim::camera::Camera;
 use dynamind_sim::dataset::Dataset;
 use dynamind_sim::env::Env;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
 use dynamind_sim::tasks::{Task, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
-use dynamind_trainer::eval::run_episodes;
-use dynamind_trainer::files::{load_model, read_spec};
+use dynamind_trainer::eval::{camera_for, run_episodes};
+use dynamind_trainer::files::load_run;
 use std::path::PathBuf;
 
 fn main() -> anyhow::Result<()> {
@@ -22,14 +21,10 @@ fn main() -> anyhow::Result<()> {
     let data = Dataset::open(std::path::Path::new(&args[1]))?;
     let fam: TaskFamily = args[2].parse()?;
     let n: usize = args.get(3).map_or(Ok(100), |s| s.parse())?;
-    let spec = read_spec(&run.join("spec.json"))?;
     let dev = Device::flex();
-    let model = load_model(&spec, &run.join("model.safetensors"), &dev)?;
+    let (spec, model) = load_run(&run, &dev)?;
     let cfg = dynamind_sim::default_config();
-    let camera = Camera::new(
-        usize::from(spec.image_height),
-        usize::from(spec.image_width),
-    );
+    let camera = camera_for(&spec);
     let (mut envs, mut qs, mut checked) = (Vec::new(), Vec::new(), Vec::new());
     for e in data
         .episodes()

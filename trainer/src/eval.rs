@@ -160,6 +160,14 @@ pub fn run_episodes(
     Ok(())
 }
 
+/// The sim camera that renders the frames `spec`'s model sees (its image size).
+pub fn camera_for(spec: &ModelSpec) -> Camera {
+    Camera::new(
+        usize::from(spec.image_height),
+        usize::from(spec.image_width),
+    )
+}
+
 /// The sim's arm, if `spec`'s model acts on as many joints as it has.
 fn sim_arm_for(spec: &ModelSpec) -> Result<dynamind_firmware_config::DeviceConfig, String> {
     let cfg = dynamind_sim::default_config();
@@ -184,11 +192,7 @@ pub fn evaluate(
 ) -> Result<Vec<FamilyResult>, String> {
     let (episodes, seed, held_out) = (plan.episodes, plan.seed, plan.held_out);
     let cfg = sim_arm_for(spec)?;
-    let (h, w) = (
-        usize::from(spec.image_height),
-        usize::from(spec.image_width),
-    );
-    let camera = Camera::new(h, w);
+    let camera = camera_for(spec);
     let d = usize::from(spec.embed_dim);
     let mut out = Vec::new();
     for &fam in &plan.families {
@@ -256,10 +260,7 @@ pub fn record_dagger(
     {
         return Err(format!("expert probability {p}: need 0 <= p <= 1"));
     }
-    let camera = Camera::new(
-        usize::from(spec.image_height),
-        usize::from(spec.image_width),
-    );
+    let camera = camera_for(spec);
     let d = usize::from(spec.embed_dim);
     let mut writer =
         Writer::create(dir, cfg.arm.joints.len(), camera).map_err(|e| e.to_string())?;

@@ -39,6 +39,14 @@ pub(crate) fn err(file: &Path, message: impl ToString) -> FileError {
     }
 }
 
+/// A trained run directory's model: its `spec.json` ([`read_spec`]) and its weights
+/// ([`load_model`]) on `device`.
+pub fn load_run(run: &Path, device: &Device) -> Result<(ModelSpec, DynaMind), FileError> {
+    let spec = read_spec(&run.join(SPEC_FILE))?;
+    let model = load_model(&spec, &run.join(MODEL_FILE), device)?;
+    Ok((spec, model))
+}
+
 /// Write the model's weights (f32, field-path names, no metadata so the bytes are reproducible).
 pub fn save_model(model: &DynaMind, path: &Path) -> Result<(), FileError> {
     let mut store = SafetensorsStore::from_file(path)

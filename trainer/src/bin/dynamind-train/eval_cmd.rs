@@ -6,7 +6,7 @@ use clap::Args;
 use dynamind_sim::dataset::Detours;
 use dynamind_sim::tasks::TaskFamily;
 use dynamind_trainer::eval::{EvalPlan, EvalReport, evaluate, markdown, record_dagger};
-use dynamind_trainer::files::{MODEL_FILE, SPEC_FILE, load_model, read_spec, write_json};
+use dynamind_trainer::files::{load_run, write_json};
 use std::path::PathBuf;
 
 /// Flags of `eval`.
@@ -101,9 +101,8 @@ pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("--lead-prob/--lead-ticks: {e}"))?;
     let relabel = a.relabel.then(|| a.expert_prob.unwrap_or(0.0));
     let families = parse_families(&a.families)?;
-    let spec = read_spec(&a.run.join(SPEC_FILE))?;
     let device = Device::flex();
-    let model = load_model(&spec, &a.run.join(MODEL_FILE), &device)?;
+    let (spec, model) = load_run(&a.run, &device)?;
     let t0 = std::time::Instant::now();
     let index = record_dagger(
         &model, &spec, &a.out, &families, a.episodes, a.seed, leads, relabel, &device,
@@ -128,9 +127,8 @@ pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
 /// Run `eval`.
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be positive");
-    let spec = read_spec(&a.run.join(SPEC_FILE))?;
     let device = Device::flex();
-    let model = load_model(&spec, &a.run.join(MODEL_FILE), &device)?;
+    let (spec, model) = load_run(&a.run, &device)?;
     let families = parse_families(&a.families)?;
     let t0 = std::time::Instant::now();
     let plan = EvalPlan {
