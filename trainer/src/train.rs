@@ -427,13 +427,19 @@ pub struct Losses {
 /// Image positions with `NaN` for "not visible" → (values with 0 there, mask of 1 per visible
 /// `[x, y]` pair).
 pub fn visible_xy(xy: &[f32]) -> (Vec<f32>, Vec<f32>) {
-    let mask = xy
-        .chunks_exact(2)
-        .map(|p| f32::from(u8::from(p[0].is_finite() && p[1].is_finite())))
+    visible(xy, 2)
+}
+
+/// [`visible_xy`] for rows of `width` values: (values with 0 where `NaN`, mask of 1 per row
+/// whose values are all finite).
+pub fn visible(v: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+    let mask = v
+        .chunks_exact(width)
+        .map(|r| f32::from(u8::from(r.iter().all(|x| x.is_finite()))))
         .collect();
-    let vals = xy
+    let vals = v
         .iter()
-        .map(|&v| if v.is_finite() { v } else { 0.0 })
+        .map(|&x| if x.is_finite() { x } else { 0.0 })
         .collect();
     (vals, mask)
 }
@@ -760,21 +766,28 @@ pub fn frame_aux_loss(
     } else {
         Vec::new()
     };
-    for (head, weight, xy) in [
-        (&aux.frame_target, lw.frame_target_aux, truth.target_xy),
-        (&aux.frame_dest, lw.frame_dest_aux, truth.dest_xy),
-        (&aux.frame_gripper, lw.frame_gripper_aux, &gripper[..]),
+    let near = if near_on {
+        nearness(&gripper, truth.target_xy)
+    } else {
+        Vec::new()
+    };
+    // One masked row per frame: `[x, y]` positions, and the nearness.
+    for (head, weight, values, w) in [
+        (&aux.frame_target, lw.frame_target_aux, truth.target_xy, 2),
+        (&aux.frame_dest, lw.frame_dest_aux, truth.dest_xy, 2),
+        (&aux.frame_gripper, lw.frame_gripper_aux, &gripper[..], 2),
+        (&aux.frame_near, lw.frame_near_aux, &near[..], 1),
     ] {
         let Some(head) = head.as_ref().filter(|_| weight > 0.0) else {
             continue;
         };
-        let (vals, mut mask) = visible_xy(xy);
+        let (vals, mut mask) = visible(values, w);
         for (m, &v) in mask.iter_mut().zip(valid) {
             *m *= f32::from(u8::from(v));
         }
         l = l + masked_mse(
-            head.forward(e.clone()).reshape([n, 1, 2]),
-            tensor(vals, [n, 1, 2], device),
+            head.forward(e.clone()).reshape([n, 1, w]),
+            tensor(vals, [n, 1, w], device),
             tensor(mask, [n, 1], device),
         )
         .mul_scalar(weight);
@@ -792,21 +805,6 @@ pub fn frame_aux_loss(
             tensor(mask, [n, k], device),
         )
         .mul_scalar(lw.blocks_aux);
-    }
-    if let (Some(head), true) = (&aux.frame_near, near_on) {
-        let near = nearness(&gripper, truth.target_xy);
-        let mask: Vec<f32> = near
-            .iter()
-            .zip(valid)
-            .map(|(v, &ok)| f32::from(u8::from(ok && v.is_finite())))
-            .collect();
-        let vals = near.iter().map(|v| if v.is_finite() { *v } else { 0.0 });
-        l = l + masked_mse(
-            head.forward(e.clone()).reshape([n, 1, 1]),
-            tensor(vals.collect(), [n, 1, 1], device),
-            tensor(mask, [n, 1], device),
-        )
-        .mul_scalar(lw.frame_near_aux);
     }
     if let (Some(head), true) = (&aux.joints, lw.joints_aux > 0.0) {
         let j = truth.joints.len() / n.max(1);
