@@ -482,37 +482,92 @@ pub fn record_led_episode(
     rec.finish()
 }
 
+/// How [`record_relabelled_episode`] labels a policy's rollout and when it ends it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relabel {
+    /// Per tick, the probability (drawn from the seed) that the label is sent instead of the
+    /// policy's command: the mixture policy of DAgger's β. 0: the policy alone drives.
+    pub expert_prob: f32,
+    /// End the episode (unsolved) once the label has held the joints still this many ticks in a
+    /// row, those ticks included; 0: never, the policy drives to success or the step budget. The
+    /// expert's own demonstrations hold at most 4 ticks in a row (the pauses around a grasp, a
+    /// push's close); a longer run is a state the policy keeps the arm in, labelled the same
+    /// way tick after tick.
+    pub stop_after_holds: usize,
+    /// Label with [`Expert::moving_while_opening`]: where the expert would hold still until its
+    /// gripper is open, the label opens it and moves on.
+    pub move_while_opening: bool,
+}
+
+impl Relabel {
+    /// Classic DAgger at `expert_prob`: the expert's own labels, to the end of the episode.
+    pub fn new(expert_prob: f32) -> Relabel {
+        Relabel {
+            expert_prob,
+            stop_after_holds: 0,
+            move_while_opening: false,
+        }
+    }
+
+    /// Refuse a probability outside [0, 1], naming it.
+    pub fn validate(&self) -> Result<(), String> {
+        if (0.0..=1.0).contains(&self.expert_prob) {
+            Ok(())
+        } else {
+            Err(format!(
+                "expert probability {}: need 0 <= p <= 1",
+                self.expert_prob
+            ))
+        }
+    }
+}
+
 /// Record one of a policy's rollouts relabelled by the expert (DAgger): each tick `drive(world,
 /// frame, action)` writes what the policy sends, the expert labels the state
 /// ([`Expert::label_into`], stepping from the command sent the tick before) and, with
-/// probability `expert_prob` per tick (drawn from the seed), the label is sent instead (the
-/// mixture policy of DAgger's β). The policy drives to the end, success or step budget; the
-/// episode's `expert_actions` are the labels and `actions` what was sent.
+/// probability `relabel.expert_prob` per tick (drawn from the seed), the label is sent instead
+/// (the mixture policy of DAgger's β). The policy drives to the end: success, the step budget,
+/// or `relabel.stop_after_holds`. The episode's `expert_actions` are the labels and `actions`
+/// what was sent.
 pub fn record_relabelled_episode(
     cfg: &DeviceConfig,
     task: &Task,
     phrasing: usize,
     seed: u64,
     camera: Camera,
-    expert_prob: f32,
+    relabel: Relabel,
     drive: &mut Drive<'_>,
 ) -> Episode {
     let mut rec = Recording::new(cfg, task, phrasing, seed, camera);
     let mut expert = Expert::new(task, derive_seed(seed, 3));
+    if relabel.move_while_opening {
+        expert = expert.moving_while_opening();
+    }
     let mut coin = Rng::new(derive_seed(seed, 8));
     let mut sent = rec.world.joint_positions().to_vec();
     sent.push(0.0);
     let mut label = sent.clone();
     let mut labels = Vec::new();
     let j = rec.world.joint_count();
+    let mut holds = 0;
     while rec.observe() {
         expert.label_into(&rec.world, &sent[..j], &mut label);
+        // A hold: the label's joints are the command sent the tick before (the first tick's
+        // "command" is the measured start posture, so it does not count).
+        holds = if rec.ep.info.steps > 0 && label[..j] == sent[..j] {
+            holds + 1
+        } else {
+            0
+        };
         drive(&rec.world, &rec.frame, &mut sent);
-        if coin.chance(expert_prob) {
+        if coin.chance(relabel.expert_prob) {
             sent.copy_from_slice(&label);
         }
         labels.extend_from_slice(&label);
         rec.send(&sent);
+        if relabel.stop_after_holds > 0 && holds >= relabel.stop_after_holds {
+            break;
+        }
     }
     rec.ep.info.relabelled = true;
     rec.ep.expert_actions = Some(labels);
@@ -1343,7 +1398,7 @@ mod tests {
     fn relabelled_by(
         task: &Task,
         seed: u64,
-        expert_prob: f32,
+        relabel: Relabel,
         mut driver: Expert,
     ) -> (Episode, Vec<(bool, bool)>) {
         let cfg = crate::default_config();
@@ -1354,7 +1409,7 @@ mod tests {
             0,
             seed,
             Camera::new(16, 16),
-            expert_prob,
+            relabel,
             &mut |w, _, out| {
                 let k = w.subtasks_done().min(task.subtasks.len() - 1);
                 let held = w.carried().is_some() && w.carried() == w.target_block(k);
@@ -1371,8 +1426,12 @@ mod tests {
             for n in 0..3u64 {
                 let seed = derive_seed(77, 10 * i as u64 + n);
                 let task = Task::sample(family, &mut Rng::new(seed));
-                let (ep, _) =
-                    relabelled_by(&task, seed, 0.5, Expert::new(&task, derive_seed(seed, 3)));
+                let (ep, _) = relabelled_by(
+                    &task,
+                    seed,
+                    Relabel::new(0.5),
+                    Expert::new(&task, derive_seed(seed, 3)),
+                );
                 assert!(
                     ep.info.relabelled && ep.info.success,
                     "{family:?} {n}: {:?}",
@@ -1399,7 +1458,7 @@ mod tests {
                 let task = Task::sample(family, &mut Rng::new(seed));
                 // A fumbler closes beside the block: the labels say open wherever it is shut.
                 let fumbler = Expert::fumbler(&task, derive_seed(seed, 3), [0.065, 0.0]);
-                let (ep, seen) = relabelled_by(&task, seed, 0.0, fumbler);
+                let (ep, seen) = relabelled_by(&task, seed, Relabel::new(0.0), fumbler);
                 let labels = ep.expert_actions.unwrap();
                 for (t, &(_, shut)) in seen.iter().enumerate() {
                     if shut {
@@ -1411,7 +1470,7 @@ mod tests {
                 // the block closed, the labels carry it (releasing only at the labeller's own
                 // drop spot, a few ticks).
                 let other = Expert::new(&task, derive_seed(seed ^ 0x5eed, 3));
-                let (ep, seen) = relabelled_by(&task, seed, 0.0, other);
+                let (ep, seen) = relabelled_by(&task, seed, Relabel::new(0.0), other);
                 let labels = ep.expert_actions.unwrap();
                 for (t, &(hold, _)) in seen.iter().enumerate() {
                     if hold && ep.actions[t * a + 3] == 1.0 {
@@ -1431,6 +1490,100 @@ mod tests {
         );
     }
 
+    /// The longest run of hold labels (joints equal to the command sent the tick before) in `ep`,
+    /// and the tick it ends on.
+    fn longest_hold(ep: &Episode) -> (usize, usize) {
+        let (a, j) = (ep.joints + 1, ep.joints);
+        let labels = ep.expert_actions.as_ref().unwrap();
+        let (mut run, mut best) = (0, (0, 0));
+        for t in 1..ep.info.steps {
+            let hold = labels[t * a..t * a + j] == ep.actions[(t - 1) * a..(t - 1) * a + j];
+            run = if hold { run + 1 } else { 0 };
+            if run > best.0 {
+                best = (run, t);
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn a_relabelled_rollout_stops_where_the_label_keeps_holding_still() {
+        // A fumbler closes beside the block and drives on shut: the expert's label holds still
+        // (open first) tick after tick. With `stop_after_holds` the episode is the same rollout
+        // cut at the end of the first run of that many holds.
+        let mut cut = 0;
+        for n in 0..6u64 {
+            let seed = derive_seed(93, n);
+            let task = Task::sample(TaskFamily::PickPlaceBin, &mut Rng::new(seed));
+            let fumbler = || Expert::fumbler(&task, derive_seed(seed, 3), [0.065, 0.0]);
+            let (whole, _) = relabelled_by(&task, seed, Relabel::new(0.5), fumbler());
+            let stop = Relabel {
+                stop_after_holds: 5,
+                ..Relabel::new(0.5)
+            };
+            let (ep, _) = relabelled_by(&task, seed, stop, fumbler());
+            let t = ep.info.steps;
+            assert!(t <= whole.info.steps && ep.info.relabelled);
+            let a = ep.joints + 1;
+            assert_eq!(ep.actions[..], whole.actions[..t * a], "{n}: not a prefix");
+            assert_eq!(
+                ep.expert_actions.as_ref().unwrap()[..],
+                whole.expert_actions.as_ref().unwrap()[..t * a]
+            );
+            assert_eq!(ep.frames.len(), t * Camera::new(16, 16).frame_len());
+            if t < whole.info.steps {
+                cut += 1;
+                assert!(!ep.info.success, "{n}: {:?}", ep.info);
+                // It ends on the fifth hold in a row, the first such run.
+                assert_eq!(longest_hold(&ep), (5, t - 1), "{n}");
+            } else {
+                assert!(longest_hold(&whole).0 < 5, "{n}: ran past a run of 5 holds");
+            }
+        }
+        assert!(cut >= 3, "only {cut} of 6 fumbled rollouts were cut");
+    }
+
+    #[test]
+    fn a_labeller_moving_while_opening_opens_and_moves_on_where_the_expert_holds() {
+        // The same fumbled rollouts: where the expert's label would hold still with the gripper
+        // shut on nothing, the moving labeller's says open and steps toward the block.
+        let (mut shut, mut expert_holds, mut moving_holds) = (0, 0, 0);
+        for n in 0..6u64 {
+            let seed = derive_seed(93, n);
+            let task = Task::sample(TaskFamily::PickPlaceBin, &mut Rng::new(seed));
+            let fumbler = || Expert::fumbler(&task, derive_seed(seed, 3), [0.065, 0.0]);
+            let moving = Relabel {
+                move_while_opening: true,
+                ..Relabel::new(0.0)
+            };
+            // With β = 0 the fumbler alone drives: both rollouts are the same, only the labels
+            // differ.
+            let (ep, seen) = relabelled_by(&task, seed, Relabel::new(0.0), fumbler());
+            let (mv, _) = relabelled_by(&task, seed, moving, fumbler());
+            assert_eq!(ep.actions, mv.actions, "{n}");
+            let a = ep.joints + 1;
+            let (l0, l1) = (ep.expert_actions.unwrap(), mv.expert_actions.unwrap());
+            for (t, &(_, s)) in seen.iter().enumerate().skip(1) {
+                if s {
+                    shut += 1;
+                    let prev = &ep.actions[(t - 1) * a..(t - 1) * a + 3];
+                    expert_holds += usize::from(&l0[t * a..t * a + 3] == prev);
+                    moving_holds += usize::from(&l1[t * a..t * a + 3] == prev);
+                    assert_eq!(l1[t * a + 3], 0.0, "{n} tick {t}: not labelled open");
+                }
+            }
+        }
+        assert!(shut > 100, "{shut}");
+        assert!(
+            expert_holds * 2 > shut,
+            "expert holds {expert_holds} of {shut}"
+        );
+        assert!(
+            moving_holds * 10 < shut,
+            "moving labeller holds {moving_holds} of {shut}"
+        );
+    }
+
     #[test]
     fn relabelled_episodes_read_back_with_their_labels() {
         let cfg = crate::default_config();
@@ -1439,7 +1592,15 @@ mod tests {
         let mut w = Writer::create(dir.path(), 3, Camera::new(16, 16)).unwrap();
         let drive =
             &mut |_: &World, _: &[u8], out: &mut [f32]| out.copy_from_slice(&[0.1, 0.2, 0.3, 0.0]);
-        let ep = record_relabelled_episode(&cfg, &task, 1, 4, Camera::new(16, 16), 0.0, drive);
+        let ep = record_relabelled_episode(
+            &cfg,
+            &task,
+            1,
+            4,
+            Camera::new(16, 16),
+            Relabel::new(0.0),
+            drive,
+        );
         assert!(ep.actions.chunks(4).all(|c| c == [0.1, 0.2, 0.3, 0.0]));
         assert_ne!(ep.expert_actions.as_ref(), Some(&ep.actions));
         w.write(ep.clone()).unwrap();

@@ -56,6 +56,9 @@ pub struct Expert {
     decoy: Option<usize>,
     /// Added to every aim ([`Expert::fumbler`]): 0 for the expert.
     aim_offset: [f32; 2],
+    /// Move on while the gripper opens instead of holding still until it is open
+    /// ([`Expert::moving_while_opening`]): false for the expert.
+    move_while_opening: bool,
     last: Vec<f32>,
     current: Vec<f32>,
     scratch: Vec<f32>,
@@ -100,6 +103,7 @@ impl Expert {
             phase: Phase::Start,
             decoy: None,
             aim_offset: [0.0; 2],
+            move_while_opening: false,
             last: Vec::new(),
             current: Vec::new(),
             scratch: Vec::new(),
@@ -123,6 +127,23 @@ impl Expert {
             aim_offset: offset,
             ..Expert::new(task, seed)
         }
+    }
+
+    /// This expert, but moving on toward its next goal while its gripper opens, where the expert
+    /// holds still until it is open (before going to a block, re-approaching a push, or reaching).
+    /// It still waits to be open before it closes. A labeller for states a policy drove into with
+    /// the gripper shut on nothing ([`crate::dataset::Relabel::move_while_opening`]): there the
+    /// expert's hold is the right label only if the open it also sends is then taken.
+    pub fn moving_while_opening(self) -> Expert {
+        Expert {
+            move_while_opening: true,
+            ..self
+        }
+    }
+
+    /// Whether to hold still this tick for a gripper that is not yet open enough.
+    fn waits_to_open(&self, open_enough: bool) -> bool {
+        !open_enough && !self.move_while_opening
     }
 
     /// Continue from joint command `command` (rad) instead of the measured joints, e.g. the last
@@ -283,7 +304,7 @@ impl Expert {
         }
         match sub.kind {
             SubtaskKind::Reach => {
-                if world.carried().is_some() || !open_enough {
+                if world.carried().is_some() || self.waits_to_open(open_enough) {
                     return hold;
                 }
                 (aimed, false, Move::Transit)
@@ -308,10 +329,11 @@ impl Expert {
                             };
                         }
                         Phase::GoTo => {
-                            if world.carried().is_some() || !open_enough {
+                            if world.carried().is_some() || self.waits_to_open(open_enough) {
                                 return hold;
                             }
-                            if dist(ee, aimed) < ARRIVED_M * 0.5
+                            if open_enough
+                                && dist(ee, aimed) < ARRIVED_M * 0.5
                                 && world.joint_velocities().iter().all(|v| v.abs() < 0.5)
                             {
                                 self.phase = Phase::Close;
@@ -372,10 +394,10 @@ impl Expert {
                             self.phase = Phase::Approach;
                         }
                         Phase::Approach => {
-                            if world.carried().is_some() || !open_enough {
+                            if world.carried().is_some() || self.waits_to_open(open_enough) {
                                 return hold;
                             }
-                            if dist(ee, pre) < ARRIVED_M {
+                            if open_enough && dist(ee, pre) < ARRIVED_M {
                                 self.phase = Phase::ClosePush;
                                 continue;
                             }

@@ -8,7 +8,7 @@
 //! `cargo run --release -p dynamind-trainer --example relabel_probe -- RUN EPISODES SEED`
 
 use burn::tensor::Device;
-use dynamind_sim::dataset::{Split, episode_plan, record_relabelled_episode};
+use dynamind_sim::dataset::{Relabel, Split, episode_plan, record_relabelled_episode};
 use dynamind_sim::expert::{on_push_line, push_offset};
 use dynamind_sim::tasks::{SubtaskKind, TaskFamily};
 use dynamind_trainer::data::embed_instruction;
@@ -47,7 +47,7 @@ fn main() -> anyhow::Result<()> {
             phrasing,
             ep_seed,
             camera,
-            0.0,
+            Relabel::new(0.0),
             &mut |w, img, out| {
                 let s = st.get_or_insert_with(|| {
                     Stepper::new(

@@ -9,7 +9,8 @@ use burn::tensor::Device;
 use dynamind_firmware_config::model::ModelSpec;
 use dynamind_sim::camera::Camera;
 use dynamind_sim::dataset::{
-    Detours, Index, Split, Writer, episode_plan, record_led_episode, record_relabelled_episode,
+    Detours, Index, Relabel, Split, Writer, episode_plan, record_led_episode,
+    record_relabelled_episode,
 };
 use dynamind_sim::env::Env;
 use dynamind_sim::rng::{Rng as SimRng, derive_seed};
@@ -237,10 +238,10 @@ pub fn evaluate(
 /// policy left the arm: DAgger with the expert as the labeller, in the data set's detour format
 /// (the policy's ticks are `detour_ticks`, history for the trainer, never imitated).
 ///
-/// With `relabel = Some(expert_prob)` a led episode is instead the policy's whole rollout, every
-/// tick labelled by the expert from the state the policy drove into (`relabelled`,
-/// `expert_actions`; [`record_relabelled_episode`]), the label sent instead of the policy's
-/// command with probability `expert_prob` per tick; `leads`' tick range is then unused.
+/// With `relabel = Some(r)` a led episode is instead the policy's whole rollout, every tick
+/// labelled by the expert from the state the policy drove into (`relabelled`, `expert_actions`;
+/// [`record_relabelled_episode`]), the label sent instead of the policy's command with
+/// probability `r.expert_prob` per tick; `leads`' tick range is then unused.
 #[allow(clippy::too_many_arguments)]
 pub fn record_dagger(
     model: &DynaMind,
@@ -250,15 +251,13 @@ pub fn record_dagger(
     episodes: usize,
     seed: u64,
     leads: Detours,
-    relabel: Option<f32>,
+    relabel: Option<Relabel>,
     device: &Device,
 ) -> Result<Index, String> {
     let cfg = sim_arm_for(spec)?;
     leads.validate()?;
-    if let Some(p) = relabel
-        && !(0.0..=1.0).contains(&p)
-    {
-        return Err(format!("expert probability {p}: need 0 <= p <= 1"));
+    if let Some(r) = relabel {
+        r.validate()?;
     }
     let camera = camera_for(spec);
     let d = usize::from(spec.embed_dim);
@@ -277,8 +276,8 @@ pub fn record_dagger(
             out.copy_from_slice(&st.step(img, w.joint_positions())[0].command);
         };
         let ep = match relabel {
-            Some(p) if ticks > 0 => {
-                record_relabelled_episode(&cfg, &task, phrasing, ep_seed, camera, p, &mut drive)
+            Some(r) if ticks > 0 => {
+                record_relabelled_episode(&cfg, &task, phrasing, ep_seed, camera, r, &mut drive)
             }
             _ => record_led_episode(
                 &cfg,
@@ -468,7 +467,7 @@ mod tests {
                 n,
                 9,
                 all,
-                Some(beta),
+                Some(Relabel::new(beta)),
                 &dev,
             )
         };

@@ -269,6 +269,12 @@ fn fit_writes_the_contract_files_and_eval_reports() {
             &["--relabel", "--expert-prob", "2"][..],
             "expert probability 2",
         ),
+        (&["--stop-after-holds", "5"][..], "--relabel"),
+        (&["--move-while-opening"][..], "--relabel"),
+        (
+            &["--relabel", "--stop-after-holds", "0"][..],
+            "--stop-after-holds",
+        ),
     ] {
         let out = bin()
             .args(dagger_args)

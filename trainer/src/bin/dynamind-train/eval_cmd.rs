@@ -3,7 +3,7 @@
 use anyhow::Context;
 use burn::tensor::Device;
 use clap::Args;
-use dynamind_sim::dataset::Detours;
+use dynamind_sim::dataset::{Detours, Relabel};
 use dynamind_sim::tasks::TaskFamily;
 use dynamind_trainer::eval::{EvalPlan, EvalReport, evaluate, markdown, record_dagger};
 use dynamind_trainer::files::{load_run, write_json};
@@ -69,6 +69,15 @@ pub struct DaggerArgs {
     /// policy's command (DAgger's β). 0: the policy alone drives.
     #[arg(long, requires = "relabel")]
     expert_prob: Option<f32>,
+    /// With --relabel: end a rollout (unsolved) once the expert's label has held the joints
+    /// still this many ticks in a row, those ticks kept (the expert's own demonstrations hold at
+    /// most 4 in a row). Default: never, each rollout runs to success or the step budget.
+    #[arg(long, requires = "relabel", value_parser = clap::value_parser!(u64).range(1..))]
+    stop_after_holds: Option<u64>,
+    /// With --relabel: where the expert would hold still until its gripper is open, label an
+    /// open and a step on toward its goal instead.
+    #[arg(long, requires = "relabel")]
+    move_while_opening: bool,
 }
 
 /// The families named by `--families` (all when empty).
@@ -99,7 +108,11 @@ pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
     };
     let leads = Detours::from_flags(a.lead_prob, ticks)
         .map_err(|e| anyhow::anyhow!("--lead-prob/--lead-ticks: {e}"))?;
-    let relabel = a.relabel.then(|| a.expert_prob.unwrap_or(0.0));
+    let relabel = a.relabel.then(|| Relabel {
+        stop_after_holds: a.stop_after_holds.map_or(0, |k| k as usize),
+        move_while_opening: a.move_while_opening,
+        ..Relabel::new(a.expert_prob.unwrap_or(0.0))
+    });
     let families = parse_families(&a.families)?;
     let device = Device::flex();
     let (spec, model) = load_run(&a.run, &device)?;
