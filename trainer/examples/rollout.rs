@@ -23,7 +23,7 @@ use dynamind_sim::expert::Expert;
 use dynamind_sim::rng::derive_seed;
 use dynamind_sim::tasks::{SubtaskKind, Task, TaskFamily, Zone};
 use dynamind_trainer::data::embed_instruction;
-use dynamind_trainer::eval::{EvalEpisode, eval_episode};
+use dynamind_trainer::eval::{EvalEpisode, camera_for, eval_episode};
 use dynamind_trainer::files::load_run;
 use dynamind_trainer::infer::Stepper;
 use std::path::PathBuf;
@@ -65,7 +65,7 @@ fn main() -> anyhow::Result<()> {
             task,
             instruction,
             mut env,
-        } = eval_episode(&cfg, fam, i, 1000, false, Camera::new(64, 64));
+        } = eval_episode(&cfg, fam, i, 1000, false, camera_for(&spec));
         let q = embed_instruction(&instruction, usize::from(spec.embed_dim));
         let start = env.world().joint_positions().to_vec();
         let mut st = Stepper::new(
