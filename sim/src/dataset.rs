@@ -497,6 +497,10 @@ pub struct Relabel {
     /// Label with [`Expert::moving_while_opening`]: where the expert would hold still until its
     /// gripper is open, the label opens it and moves on.
     pub move_while_opening: bool,
+    /// Label with [`Expert::with_lenient_events`]: close wherever the block is within reach and
+    /// release wherever the block is well inside its destination, not only where the expert
+    /// aimed and drew its drop spot.
+    pub lenient_events: bool,
 }
 
 impl Relabel {
@@ -506,6 +510,7 @@ impl Relabel {
             expert_prob,
             stop_after_holds: 0,
             move_while_opening: false,
+            lenient_events: false,
         }
     }
 
@@ -542,6 +547,9 @@ pub fn record_relabelled_episode(
     let mut expert = Expert::new(task, derive_seed(seed, 3));
     if relabel.move_while_opening {
         expert = expert.moving_while_opening();
+    }
+    if relabel.lenient_events {
+        expert = expert.with_lenient_events();
     }
     let mut coin = Rng::new(derive_seed(seed, 8));
     let mut sent = rec.world.joint_positions().to_vec();
@@ -1581,6 +1589,89 @@ mod tests {
         assert!(
             moving_holds * 10 < shut,
             "moving labeller holds {moving_holds} of {shut}"
+        );
+    }
+
+    #[test]
+    fn lenient_labels_close_near_the_block_and_release_inside_the_destination() {
+        // A driver aiming 1.5 cm beside the block (inside the grasp radius, outside the expert's
+        // 6 mm) and dropping at its own spot: near the block the lenient labeller says close
+        // where the expert says go on to its own aim; carrying the block well inside the
+        // destination it says release where the expert carries on to its own drop spot.
+        use crate::expert::{LENIENT_GRASP_M, LENIENT_INSIDE_M};
+        let cfg = crate::default_config();
+        let a = 4;
+        // [ticks, expert labels the event, lenient labels the event], for the close and release.
+        let (mut close, mut release) = ([0usize; 3], [0usize; 3]);
+        for family in [TaskFamily::PickPlaceBin, TaskFamily::PickPlaceZone] {
+            for n in 0..6u64 {
+                let seed = derive_seed(95, n + 10 * family as u64);
+                let task = Task::sample(family, &mut Rng::new(seed));
+                let mut labels = Vec::new();
+                let mut near = Vec::new();
+                for lenient_events in [false, true] {
+                    let relabel = Relabel {
+                        lenient_events,
+                        ..Relabel::new(0.0)
+                    };
+                    let mut driver = Expert::fumbler(&task, derive_seed(seed, 3), [0.015, 0.0]);
+                    near.clear();
+                    let ep = record_relabelled_episode(
+                        &cfg,
+                        &task,
+                        0,
+                        seed,
+                        Camera::new(16, 16),
+                        relabel,
+                        &mut |w, _, out| {
+                            let bi = w.target_block(0).unwrap();
+                            let b = w.blocks()[bi].pos;
+                            let ee = w.end_effector();
+                            let d = ((b[0] - ee[0]).powi(2) + (b[1] - ee[1]).powi(2)).sqrt();
+                            let open = w.gripper_opening_mm() >= w.grip_width_mm() + 5.0;
+                            let region = match task.subtasks[0].kind.zone() {
+                                Some(z) => w.zone(z),
+                                None => w.bin(),
+                            };
+                            let m = region.half_m - LENIENT_INSIDE_M - 0.005;
+                            let inside = (b[0] - region.center[0]).abs() <= m
+                                && (b[1] - region.center[1]).abs() <= m;
+                            near.push((
+                                open && w.carried().is_none() && d < LENIENT_GRASP_M - 0.002,
+                                w.carried() == Some(bi) && inside,
+                            ));
+                            driver.act_into(w, out);
+                        },
+                    );
+                    labels.push(ep.expert_actions.unwrap());
+                }
+                for (t, &(by_block, over_goal)) in near.iter().enumerate() {
+                    let g = |l: &Vec<f32>| l[t * a + 3];
+                    if by_block {
+                        close[0] += 1;
+                        close[1] += usize::from(g(&labels[0]) == 1.0);
+                        close[2] += usize::from(g(&labels[1]) == 1.0);
+                    }
+                    if over_goal {
+                        release[0] += 1;
+                        release[1] += usize::from(g(&labels[0]) == 0.0);
+                        release[2] += usize::from(g(&labels[1]) == 0.0);
+                    }
+                }
+            }
+        }
+        assert!(close[0] > 20 && close[2] == close[0], "close {close:?}");
+        assert!(
+            close[1] * 2 < close[0],
+            "the expert closes there too: {close:?}"
+        );
+        assert!(
+            release[0] > 20 && release[2] * 10 >= release[0] * 9,
+            "release {release:?}"
+        );
+        assert!(
+            release[1] * 2 < release[0],
+            "the expert releases there too: {release:?}"
         );
     }
 

@@ -59,12 +59,20 @@ pub struct Expert {
     /// Move on while the gripper opens instead of holding still until it is open
     /// ([`Expert::moving_while_opening`]): false for the expert.
     move_while_opening: bool,
+    /// Close and release wherever that works ([`Expert::with_lenient_events`]): false for the
+    /// expert.
+    lenient_events: bool,
     last: Vec<f32>,
     current: Vec<f32>,
     scratch: Vec<f32>,
 }
 
 const ARRIVED_M: f32 = 0.012;
+/// [`Expert::with_lenient_events`] closes with the block this near (m): half the grasp radius.
+pub const LENIENT_GRASP_M: f32 = crate::world::GRASP_RADIUS_M * 0.5;
+/// [`Expert::with_lenient_events`] releases with the carried block this far inside its
+/// destination region (m).
+pub const LENIENT_INSIDE_M: f32 = 0.03;
 
 /// Where `ee` is relative to the contact point behind a block at `block` pushed toward `goal`:
 /// `(along, across)` the block → goal line, m (along < 0: behind the contact point).
@@ -104,6 +112,7 @@ impl Expert {
             decoy: None,
             aim_offset: [0.0; 2],
             move_while_opening: false,
+            lenient_events: false,
             last: Vec::new(),
             current: Vec::new(),
             scratch: Vec::new(),
@@ -137,6 +146,20 @@ impl Expert {
     pub fn moving_while_opening(self) -> Expert {
         Expert {
             move_while_opening: true,
+            ..self
+        }
+    }
+
+    /// This expert, but closing and releasing wherever that works rather than only where it
+    /// aimed: it closes once its gripper is open and the block is within [`LENIENT_GRASP_M`] (the
+    /// expert: its own aim point within 6 mm, the arm at rest), and releases once the carried
+    /// block is [`LENIENT_INSIDE_M`] or more inside its destination (the expert: within 1.2 cm of
+    /// the drop spot it drew). A labeller for a policy's rollouts
+    /// ([`crate::dataset::Relabel::lenient_events`]): the expert's own conditions are tighter than
+    /// a policy can place the arm, so near the block or over the destination they say "not yet".
+    pub fn with_lenient_events(self) -> Expert {
+        Expert {
+            lenient_events: true,
             ..self
         }
     }
@@ -332,9 +355,11 @@ impl Expert {
                             if world.carried().is_some() || self.waits_to_open(open_enough) {
                                 return hold;
                             }
+                            let lenient = self.lenient_events && dist(ee, block) < LENIENT_GRASP_M;
                             if open_enough
-                                && dist(ee, aimed) < ARRIVED_M * 0.5
-                                && world.joint_velocities().iter().all(|v| v.abs() < 0.5)
+                                && (lenient
+                                    || dist(ee, aimed) < ARRIVED_M * 0.5
+                                        && world.joint_velocities().iter().all(|v| v.abs() < 0.5))
                             {
                                 self.phase = Phase::Close;
                                 continue;
@@ -358,7 +383,14 @@ impl Expert {
                                 self.phase = Phase::GoTo;
                                 continue;
                             }
-                            if dist(ee, self.drop) < ARRIVED_M {
+                            let inside = |p: [f32; 2]| {
+                                let m = region.half_m - LENIENT_INSIDE_M;
+                                (p[0] - region.center[0]).abs() <= m
+                                    && (p[1] - region.center[1]).abs() <= m
+                            };
+                            if dist(ee, self.drop) < ARRIVED_M
+                                || self.lenient_events && inside(world.blocks()[bi].pos)
+                            {
                                 self.phase = Phase::Release;
                                 continue;
                             }

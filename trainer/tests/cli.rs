@@ -271,6 +271,7 @@ fn fit_writes_the_contract_files_and_eval_reports() {
         ),
         (&["--stop-after-holds", "5"][..], "--relabel"),
         (&["--move-while-opening"][..], "--relabel"),
+        (&["--lenient-events"][..], "--relabel"),
         (
             &["--relabel", "--stop-after-holds", "0"][..],
             "--stop-after-holds",

@@ -78,6 +78,11 @@ pub struct DaggerArgs {
     /// open and a step on toward its goal instead.
     #[arg(long, requires = "relabel")]
     move_while_opening: bool,
+    /// With --relabel: label a close wherever the block is within 2 cm of the gripper and a
+    /// release wherever the carried block is 3 cm or more inside its destination, where the
+    /// expert closes only at its own aim point and releases only at its own drop spot.
+    #[arg(long, requires = "relabel")]
+    lenient_events: bool,
 }
 
 /// The families named by `--families` (all when empty).
@@ -111,6 +116,7 @@ pub fn dagger(a: DaggerArgs) -> anyhow::Result<()> {
     let relabel = a.relabel.then(|| Relabel {
         stop_after_holds: a.stop_after_holds.map_or(0, |k| k as usize),
         move_while_opening: a.move_while_opening,
+        lenient_events: a.lenient_events,
         ..Relabel::new(a.expert_prob.unwrap_or(0.0))
     });
     let families = parse_families(&a.families)?;
