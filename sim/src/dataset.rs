@@ -1633,9 +1633,7 @@ mod tests {
                                 Some(z) => w.zone(z),
                                 None => w.bin(),
                             };
-                            let m = region.half_m - LENIENT_INSIDE_M - 0.005;
-                            let inside = (b[0] - region.center[0]).abs() <= m
-                                && (b[1] - region.center[1]).abs() <= m;
+                            let inside = region.contains_by(b, LENIENT_INSIDE_M + 0.005);
                             near.push((
                                 open && w.carried().is_none() && d < LENIENT_GRASP_M - 0.002,
                                 w.carried() == Some(bi) && inside,

@@ -383,13 +383,9 @@ impl Expert {
                                 self.phase = Phase::GoTo;
                                 continue;
                             }
-                            let inside = |p: [f32; 2]| {
-                                let m = region.half_m - LENIENT_INSIDE_M;
-                                (p[0] - region.center[0]).abs() <= m
-                                    && (p[1] - region.center[1]).abs() <= m
-                            };
                             if dist(ee, self.drop) < ARRIVED_M
-                                || self.lenient_events && inside(world.blocks()[bi].pos)
+                                || self.lenient_events
+                                    && region.contains_by(world.blocks()[bi].pos, LENIENT_INSIDE_M)
                             {
                                 self.phase = Phase::Release;
                                 continue;

@@ -48,7 +48,13 @@ pub struct Region {
 impl Region {
     /// Whether a point lies inside.
     pub fn contains(&self, p: [f32; 2]) -> bool {
-        (p[0] - self.center[0]).abs() <= self.half_m && (p[1] - self.center[1]).abs() <= self.half_m
+        self.contains_by(p, 0.0)
+    }
+
+    /// Whether a point lies at least `margin` (m) inside every edge.
+    pub fn contains_by(&self, p: [f32; 2], margin: f32) -> bool {
+        let h = self.half_m - margin;
+        (p[0] - self.center[0]).abs() <= h && (p[1] - self.center[1]).abs() <= h
     }
 }
 
