@@ -1626,9 +1626,8 @@ mod tests {
                         &mut |w, _, out| {
                             let bi = w.target_block(0).unwrap();
                             let b = w.blocks()[bi].pos;
-                            let ee = w.end_effector();
-                            let d = ((b[0] - ee[0]).powi(2) + (b[1] - ee[1]).powi(2)).sqrt();
-                            let open = w.gripper_opening_mm() >= w.grip_width_mm() + 5.0;
+                            let d = crate::world::dist(b, w.end_effector());
+                            let open = crate::expert::open_enough(w);
                             let region = match task.subtasks[0].kind.zone() {
                                 Some(z) => w.zone(z),
                                 None => w.bin(),

@@ -13,7 +13,7 @@
 
 use crate::rng::{Rng, derive_seed};
 use crate::tasks::{SubtaskKind, Task, TaskFamily};
-use crate::world::{BLOCK_RADIUS_M, PUSH_STANDOFF_M, TIP_RADIUS_M, World, unit};
+use crate::world::{BLOCK_RADIUS_M, PUSH_STANDOFF_M, TIP_RADIUS_M, World, dist, unit};
 use dynamind_firmware_config::DeviceConfig;
 
 /// How the expert moves this tick.
@@ -74,6 +74,12 @@ pub const LENIENT_GRASP_M: f32 = crate::world::GRASP_RADIUS_M * 0.5;
 /// destination region (m).
 pub const LENIENT_INSIDE_M: f32 = 0.03;
 
+/// Whether the gripper is open far enough for the expert to go for a block or reach: 5 mm wider
+/// than a block.
+pub fn open_enough(world: &World) -> bool {
+    world.gripper_opening_mm() >= world.grip_width_mm() + 5.0
+}
+
 /// Where `ee` is relative to the contact point behind a block at `block` pushed toward `goal`:
 /// `(along, across)` the block → goal line, m (along < 0: behind the contact point).
 pub fn push_offset(block: [f32; 2], goal: [f32; 2], ee: [f32; 2]) -> (f32, f32) {
@@ -89,10 +95,6 @@ pub fn push_offset(block: [f32; 2], goal: [f32; 2], ee: [f32; 2]) -> (f32, f32) 
 /// 2.5 cm across the line and 8 cm behind the contact point; beyond, it opens and re-approaches.
 pub fn on_push_line(along: f32, across: f32) -> bool {
     across.abs() <= 0.025 && along >= -0.08
-}
-
-fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
 impl Expert {
@@ -316,7 +318,7 @@ impl Expert {
         }
         let block = world.blocks()[bi].pos;
         let ee = world.end_effector();
-        let open_enough = world.gripper_opening_mm() >= world.grip_width_mm() + 5.0;
+        let open_enough = open_enough(world);
         let closed = world.gripper_shut();
         let aimed = [block[0] + self.aim[0], block[1] + self.aim[1]];
         let hold = (ee, false, Move::Hold);

@@ -106,7 +106,8 @@ pub struct World {
     time_s: f64,
 }
 
-fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
+/// Distance between two table points (m).
+pub fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
