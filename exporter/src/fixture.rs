@@ -275,6 +275,7 @@ pub fn tiny_spec() -> ModelSpec {
         encoder_film: false,
         proprio: dynamind_firmware_config::model::Proprio::None,
         action_horizon: 1,
+        action_chunk: 1,
         instruction_encoder: InstructionEncoder::HashV1,
     }
 }

@@ -200,6 +200,15 @@ pub struct ModelSpec {
     /// existed.
     #[serde(default = "one_tick")]
     pub action_horizon: u8,
+    /// Ticks of actions the act graph predicts at once `k` (action chunking with temporal
+    /// ensembling, as in ACT): the head's output at a frame token is `k` actions `[k, A]`, the
+    /// first for this tick and action `o` for the tick `o` later. The action a tick uses is the
+    /// mean, per value (the gripper as its logit), of every prediction made for it: at tick `t`,
+    /// action `o` of the chunks predicted at ticks `t − o`, `0 ≤ o < k`, `o ≤ t`. `k = 1` is one
+    /// action per tick, the meaning of every spec written before the field existed. Trained and
+    /// evaluated by the trainer; the exporter and the runtime refuse `k > 1` for now.
+    #[serde(default = "one_tick")]
+    pub action_chunk: u8,
     /// Instruction encoder.
     pub instruction_encoder: InstructionEncoder,
 }
@@ -294,6 +303,7 @@ impl ModelSpec {
             encoder_film: true,
             proprio: Proprio::None,
             action_horizon: 1,
+            action_chunk: 1,
             instruction_encoder: InstructionEncoder::HashV1,
         }
     }
@@ -314,6 +324,12 @@ impl ModelSpec {
             return e(
                 "proprio",
                 "none (no act graph takes the measured joints yet; train without proprio to deploy)",
+            );
+        }
+        if self.action_chunk != 1 {
+            return e(
+                "action_chunk",
+                "1 (no act graph predicts action chunks yet; train with action_chunk 1 to deploy)",
             );
         }
         None
@@ -404,6 +420,9 @@ impl ModelSpec {
         }
         if self.action_horizon == 0 || self.action_horizon > 64 {
             return e("action_horizon", "1 to 64");
+        }
+        if self.action_chunk == 0 || self.action_chunk > 64 {
+            return e("action_chunk", "1 to 64");
         }
         Ok(())
     }
@@ -727,6 +746,13 @@ pub(crate) mod tests {
                     ..spec()
                 },
             ),
+            (
+                "action_chunk",
+                ModelSpec {
+                    action_chunk: 4,
+                    ..spec()
+                },
+            ),
         ] {
             s.validate().unwrap();
             assert_eq!(s.not_deployable().map(|e| e.field), Some(field));
@@ -747,6 +773,11 @@ pub(crate) mod tests {
         let mut s = spec();
         s.action_horizon = 0;
         assert_eq!(s.validate().unwrap_err().field, "action_horizon");
+        let mut s = spec();
+        s.action_chunk = 0;
+        assert_eq!(s.validate().unwrap_err().field, "action_chunk");
+        s.action_chunk = 65;
+        assert_eq!(s.validate().unwrap_err().field, "action_chunk");
     }
 
     #[test]
@@ -764,7 +795,13 @@ pub(crate) mod tests {
     fn a_spec_written_before_the_newer_fields_keeps_its_meaning() {
         let mut v = serde_json::to_value(spec()).unwrap();
         let o = v.as_object_mut().unwrap();
-        for field in ["encoder_head", "encoder_film", "proprio", "action_horizon"] {
+        for field in [
+            "encoder_head",
+            "encoder_film",
+            "proprio",
+            "action_horizon",
+            "action_chunk",
+        ] {
             assert!(o.remove(field).is_some(), "{field}");
         }
         let old: ModelSpec = serde_json::from_value(v).unwrap();
@@ -772,6 +809,7 @@ pub(crate) mod tests {
         assert!(!old.encoder_film);
         assert_eq!(old.proprio, Proprio::None);
         assert_eq!(old.action_horizon, 1);
+        assert_eq!(old.action_chunk, 1);
     }
 
     #[test]

@@ -299,9 +299,10 @@ pub struct Batch {
     pub pixels: Vec<f32>,
     /// Actions `[B, T, A]` (what the action ring holds).
     pub actions: Vec<f32>,
-    /// Act-graph targets `[B, T, A]` from [`Episode::labels`]: the joint command `H − 1` ticks
-    /// later (clamped to the episode's last tick; `H = action_horizon`), the gripper of the tick
-    /// itself.
+    /// Act-graph targets `[B, T, k, A]` from [`Episode::labels`] (`k = action_chunk`): for the
+    /// chunk's action `o`, the joint command `H − 1 + o` ticks later and the gripper `o` ticks
+    /// later (each clamped to the episode's last tick; `H = action_horizon`). With `k = 1` that is
+    /// `[B, T, A]`: the joint command `H − 1` ticks later and the gripper of the tick itself.
     pub targets: Vec<f32>,
     /// Instruction embeddings `[B, D]`.
     pub q: Vec<f32>,
@@ -355,12 +356,13 @@ pub fn sample_batch(
     let px = 3 * usize::from(spec.image_height) * usize::from(spec.image_width);
     let d = usize::from(spec.embed_dim);
     let horizon = usize::from(spec.action_horizon.max(1));
+    let chunk = usize::from(spec.action_chunk.max(1));
     let mut batch = Batch {
         b,
         t,
         pixels: Vec::with_capacity(b * t * px),
         actions: Vec::with_capacity(b * t * a),
-        targets: Vec::with_capacity(b * t * a),
+        targets: Vec::with_capacity(b * t * chunk * a),
         q: Vec::with_capacity(b * d),
         valid: Vec::with_capacity(b * t),
         at_start: Vec::with_capacity(b),
@@ -395,12 +397,15 @@ pub fn sample_batch(
             batch
                 .actions
                 .extend_from_slice(&ep.actions[i * a..(i + 1) * a]);
-            let ahead = (i + horizon - 1).min(ep.steps - 1);
             let labels = ep.labels();
-            batch
-                .targets
-                .extend_from_slice(&labels[ahead * a..ahead * a + a - 1]);
-            batch.targets.push(labels[i * a + a - 1]);
+            for o in 0..chunk {
+                let ahead = (i + horizon - 1 + o).min(ep.steps - 1);
+                let grip = (i + o).min(ep.steps - 1);
+                batch
+                    .targets
+                    .extend_from_slice(&labels[ahead * a..ahead * a + a - 1]);
+                batch.targets.push(labels[grip * a + a - 1]);
+            }
             batch.target_xy.extend_from_slice(&ep.target_xy(i));
             batch
                 .dest_xy
@@ -641,6 +646,57 @@ mod tests {
                 &labels[i * a..(i + 1) * a]
             );
         }
+    }
+
+    #[test]
+    fn a_chunk_target_holds_the_next_k_labels_clamped_at_the_end() {
+        // k = 3 with H = 2: chunk action o aims at the joint command 1 + o ticks later and the
+        // gripper o ticks later, both clamped to the last tick (5); chunk action 0 is the k = 1
+        // target.
+        let spec = ModelSpec {
+            action_horizon: 2,
+            action_chunk: 3,
+            ..tiny_spec()
+        };
+        let eps = synthetic_episodes(&spec, 1, 6, 1);
+        let ep = &eps[0];
+        let a = spec.action_dim();
+        let qs = vec![vec![0.0; usize::from(spec.embed_dim)]];
+        let b = sample_batch(&eps, &qs, &spec, 1, 8, 1.0, &mut Rng::new(0));
+        assert_eq!(b.targets.len(), 8 * 3 * a);
+        let one = ModelSpec {
+            action_chunk: 1,
+            ..spec.clone()
+        };
+        let b1 = sample_batch(&eps, &qs, &one, 1, 8, 1.0, &mut Rng::new(0));
+        for tau in 0..8 {
+            let i = tau.min(5);
+            for o in 0..3 {
+                let got = &b.targets[(tau * 3 + o) * a..(tau * 3 + o + 1) * a];
+                let ahead = (i + 1 + o).min(5);
+                let grip = (i + o).min(5);
+                assert_eq!(
+                    &got[..a - 1],
+                    &ep.actions[ahead * a..ahead * a + a - 1],
+                    "tick {tau}, chunk action {o}"
+                );
+                assert_eq!(
+                    got[a - 1],
+                    ep.actions[grip * a + a - 1],
+                    "gripper {tau} {o}"
+                );
+            }
+            assert_eq!(
+                &b.targets[tau * 3 * a..(tau * 3 + 1) * a],
+                &b1.targets[tau * a..(tau + 1) * a],
+                "chunk action 0 is the one-action target"
+            );
+        }
+        assert_ne!(
+            b.targets[a..2 * a],
+            b.targets[..a],
+            "the chunk is not one label repeated"
+        );
     }
 
     /// An episode of one (unused) frame with these block positions.

@@ -47,8 +47,12 @@ pub struct TickRecord {
     /// `proprio [L, J]`: the measured joints in the newest frame's slot, zeros elsewhere (empty
     /// without `ModelSpec::proprio`).
     pub proprio: Vec<f32>,
-    /// `action [A]` (gripper as the logit).
+    /// `action [A]` (gripper as the logit): the act graph's output with `action_chunk` 1, else
+    /// the mean of every chunk's prediction for this tick (`ModelSpec::action_chunk`).
     pub action: Vec<f32>,
+    /// The act graph's output at the newest frame token, `[k, A]` (`k = action_chunk`; with
+    /// `k = 1` the same as `action`).
+    pub chunk: Vec<f32>,
     /// The command this tick sends and feeds back into the action ring: the joint command of
     /// `action` ([`joint_command`]) and the gripper as 1.0 (close) / 0.0 (open).
     pub command: Vec<f32>,
@@ -72,6 +76,8 @@ struct Row {
     t: usize,
     /// For `random_frame`: which frame of the current window counts.
     pick: usize,
+    /// The act graph's last `min(t, k)` chunks `[k·A]`, oldest first (`k = action_chunk`).
+    chunks: VecDeque<Vec<f32>>,
 }
 
 /// Batched step-by-step inference over `N` independent episodes.
@@ -113,6 +119,7 @@ impl<'m> Stepper<'m> {
                 last: start.clone(),
                 t: 0,
                 pick: rng.below(c),
+                chunks: VecDeque::new(),
             })
             .collect();
         Stepper {
@@ -285,10 +292,16 @@ impl<'m> Stepper<'m> {
             proprio.clone().map(|p| tensor(p, [n, l, j], dev)),
         );
         let act = host(pick_per_row(out, &newest));
+        let kc = usize::from(s.action_chunk);
 
         // 5. the command, fed back into the action ring.
         for (i, row) in self.rows.iter_mut().enumerate() {
-            let raw = &act[i * a..(i + 1) * a];
+            let chunk = &act[i * kc * a..(i + 1) * kc * a];
+            if row.chunks.len() == kc {
+                row.chunks.pop_front();
+            }
+            row.chunks.push_back(chunk.to_vec());
+            let raw = &ensemble(&row.chunks, a);
             let mut taken = vec![0.0; a];
             joint_command(raw, &row.last, s.action_horizon, &mut taken[..a - 1]);
             taken[a - 1] = gripper_fed_back(raw[a - 1]);
@@ -304,10 +317,26 @@ impl<'m> Stepper<'m> {
                 rec.proprio = p[i * l * j..(i + 1) * l * j].to_vec();
             }
             rec.action = raw.to_vec();
+            rec.chunk = chunk.to_vec();
             rec.command = taken;
         }
         recs
     }
+}
+
+/// Temporal ensembling (`ModelSpec::action_chunk`): this tick's action `[A]` is the mean of
+/// action `o` of the chunk predicted `o` ticks ago, over the `chunks` kept (oldest first, the
+/// newest last, each `[k·A]`). With one chunk of one action it is that action, bit for bit.
+pub fn ensemble(chunks: &VecDeque<Vec<f32>>, a: usize) -> Vec<f32> {
+    let mut out = vec![0.0; a];
+    for (age, c) in chunks.iter().rev().enumerate() {
+        for (o, v) in out.iter_mut().zip(&c[age * a..(age + 1) * a]) {
+            *o += v;
+        }
+    }
+    let n = chunks.len() as f32;
+    out.iter_mut().for_each(|v| *v /= n);
+    out
 }
 
 /// The command an action asks for when `H = 1`: joint targets and the gripper as 1.0 (close) /
@@ -420,6 +449,61 @@ mod tests {
         );
         for (j, l) in [0.5f32, -0.5].iter().enumerate() {
             assert!((r.command[j] - (l + (r.action[j] - l) / 2.0)).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn a_chunked_tick_acts_on_the_mean_of_every_chunk_predicting_it() {
+        let _serial = crate::serial_test();
+        // By hand: two chunks of k = 2 actions (A = 2), oldest first. This tick's action is the
+        // mean of the newest chunk's action 0 and the older chunk's action 1.
+        let chunks = VecDeque::from([vec![1.0, 2.0, 3.0, 4.0], vec![5.0, 6.0, 7.0, 8.0]]);
+        assert_eq!(ensemble(&chunks, 2), [4.0, 5.0]);
+        assert_eq!(
+            ensemble(&VecDeque::from([vec![0.25, -1.5]]), 2),
+            [0.25, -1.5]
+        );
+        // In the stepper: k = 3, every tick's action (and so its command) is that mean over the
+        // chunks of the last min(t + 1, 3) ticks, and the gripper is decided on the mean logit.
+        let spec = ModelSpec {
+            action_chunk: 3,
+            ..tiny_spec()
+        };
+        let (a, k) = (3, 3);
+        let dev = Device::flex();
+        let model = DynaMind::new(&spec, &dev, 5);
+        let ep = &synthetic_episodes(&spec, 1, 6, 2)[0];
+        let q = embed_instruction(&ep.instruction, 16);
+        let start = ep.start_joints().to_vec();
+        let mut st = Stepper::new(&model, &spec, std::slice::from_ref(&q), &[start], &dev, 0);
+        let px = 3 * 32 * 32;
+        let recs: Vec<TickRecord> = (0..ep.steps)
+            .map(|t| {
+                let img = &ep.frames[t * px..(t + 1) * px];
+                st.step(img, &ep.joints[t * 2..t * 2 + 2]).remove(0)
+            })
+            .collect();
+        for (t, r) in recs.iter().enumerate() {
+            assert_eq!(r.chunk.len(), k * a);
+            let ages = 0..=t.min(k - 1);
+            let n = ages.clone().count() as f32;
+            for v in 0..a {
+                let sum: f32 = ages.clone().map(|o| recs[t - o].chunk[o * a + v]).sum();
+                assert!((r.action[v] - sum / n).abs() < 1e-6, "tick {t} value {v}");
+            }
+            assert_eq!(
+                &r.command[..a - 1],
+                &r.action[..a - 1],
+                "H = 1: the mean is sent"
+            );
+            assert_eq!(r.command[a - 1], gripper_fed_back(r.action[a - 1]));
+            if t > 0 {
+                assert_ne!(
+                    r.action,
+                    r.chunk[..a],
+                    "tick {t} is not the newest chunk alone"
+                );
+            }
         }
     }
 

@@ -317,7 +317,8 @@ pub struct Actor {
     pub blocks: Vec<Block>,
     /// Final norm.
     pub ln_f: LayerNorm,
-    /// `[D, A]` action head.
+    /// `[D, k·A]` action head (`k = ModelSpec::action_chunk`: chunk action `o` is outputs
+    /// `o·A..(o + 1)·A`).
     pub head: Linear,
 }
 
@@ -343,12 +344,16 @@ impl Actor {
             ln_in: layer_norm(d, device),
             blocks: (0..spec.layers).map(|_| Block::new(spec, device)).collect(),
             ln_f: layer_norm(d, device),
-            head: linear(d, spec.action_dim(), device),
+            head: linear(
+                d,
+                spec.action_dim() * usize::from(spec.action_chunk),
+                device,
+            ),
         }
     }
 
     /// `goal [B, D]`, `frames [B, L, D]`, `actions [B, L, A]` and, with `ModelSpec::proprio`,
-    /// `proprio [B, L, J]` → the action at every frame token `[B, L, A]` (slot `i` is the action
+    /// `proprio [B, L, J]` → the action at every frame token `[B, L, k·A]` (slot `i` is the action
     /// after frame `i`; causal, so it never sees `actions[i..]`). `proprio` slot `i` holds the
     /// measured joints at frame `i`; training and inference fill only the newest frame's slot
     /// (zeros elsewhere, so older tokens get nothing).
@@ -363,16 +368,19 @@ impl Actor {
         self.act(h, proprio)
     }
 
-    /// The head on a state from [`Actor::hidden`] (`[.., D]`), plus, with `Proprio::Residual`, the
-    /// proprio input on the joint outputs (`[.., J]`, the gripper logit untouched).
+    /// The head on a state from [`Actor::hidden`] (`[.., D]` → `[.., k·A]`), plus, with
+    /// `Proprio::Residual`, the proprio input on every chunk action's joint outputs (`[.., J]`,
+    /// the gripper logits untouched).
     pub fn act<const N: usize>(&self, state: Tensor<N>, proprio: Option<Tensor<N>>) -> Tensor<N> {
         let out = self.head.forward(state);
         match proprio {
             Some(p) if self.residual => {
                 let mut dims = p.dims();
+                let k = out.dims()[N - 1] / (dims[N - 1] + 1);
                 dims[N - 1] = 1;
                 let gripper = Tensor::zeros(dims, &p.device());
-                out + Tensor::cat(vec![p, gripper], N - 1)
+                let one = Tensor::cat(vec![p, gripper], N - 1);
+                out + Tensor::cat(vec![one; k], N - 1)
             }
             _ => out,
         }

@@ -573,7 +573,9 @@ pub fn batch_losses(
     let m = ticks.len();
     let mut frame_idx = Vec::with_capacity(m * l);
     let mut act_in = vec![0.0; m * l * a];
-    let mut target = Vec::with_capacity(m * a);
+    let chunk = usize::from(s.action_chunk);
+    let ka = chunk * a;
+    let mut target = Vec::with_capacity(m * ka);
     let mut newest = Vec::with_capacity(m);
     let mut goal_idx = Vec::with_capacity(m);
     let p_gt = cfg.hybrid.prob(step);
@@ -595,7 +597,7 @@ pub fn batch_losses(
                 }
             }
         }
-        target.extend_from_slice(&batch.targets[(bi * t + tau) * a..(bi * t + tau + 1) * a]);
+        target.extend_from_slice(&batch.targets[(bi * t + tau) * ka..(bi * t + tau + 1) * ka]);
         newest.push(nf - 1);
         // Hybrid assignment: rows 0..B(W+1) are predictions, then B·W ground-truth windows.
         let nh = (tau + 1) / c;
@@ -671,11 +673,15 @@ pub fn batch_losses(
         let pred = model
             .actor
             .act(state, proprio_in.map(|p| pick_per_row(p, &newest)));
-        let weights = action_tick_weights(&ticks, batch, c, cfg);
+        // A chunk's k actions are k rows of the loss, each weighted as its tick.
+        let weights = action_tick_weights(&ticks, batch, c, cfg)
+            .into_iter()
+            .flat_map(|w| std::iter::repeat_n(w, chunk))
+            .collect();
         action_losses(
-            pred,
-            tensor(target, [m, a], device),
-            tensor(weights, [m], device),
+            pred.reshape([m * chunk, a]),
+            tensor(target, [m * chunk, a], device),
+            tensor(weights, [m * chunk], device),
         )
     };
 
@@ -709,8 +715,10 @@ pub fn action_tick_weights(
     cfg: &TrainConfig,
 ) -> Vec<f32> {
     let (t, a, r) = (batch.t, cfg.spec.action_dim(), cfg.grip_event_ticks);
-    // Demonstrated gripper commands are 1.0 (close) or 0.0 (open).
-    let closes = |i: usize| dynamind_sim::gripper_closes(batch.targets[i * a + a - 1]);
+    let ka = a * usize::from(cfg.spec.action_chunk);
+    // Demonstrated gripper commands are 1.0 (close) or 0.0 (open); the tick's own is the first of
+    // its chunk.
+    let closes = |i: usize| dynamind_sim::gripper_closes(batch.targets[i * ka + a - 1]);
     let switch_at = |bi: usize, s: usize| {
         let i = bi * t + s;
         s > 0 && batch.valid[i] && batch.valid[i - 1] && closes(i) != closes(i - 1)
@@ -1419,6 +1427,86 @@ mod tests {
             mean(&cons[50..]) < mean(&cons[..10]),
             "consistency loss must fall too"
         );
+    }
+
+    #[test]
+    fn a_chunked_tiny_model_learns_every_action_of_its_chunk() {
+        let _serial = crate::serial_test();
+        // k = 3: the action loss is over all three actions of each trained tick's chunk, and it
+        // falls on each of them, the later ones included. BC, so that the goal is zeros and the
+        // probe below feeds the actor what training does.
+        let (mut cfg, eps) = tiny_run(150);
+        cfg.spec.action_chunk = 3;
+        cfg.spec.variant = Variant::Bc;
+        cfg.validate().unwrap();
+        let (a, k) = (cfg.spec.action_dim(), 3);
+        let mut tr = Trainer::new(cfg.clone(), &eps);
+        let qs: Vec<Vec<f32>> = eps
+            .iter()
+            .map(|e| crate::data::embed_instruction(&e.instruction, 16))
+            .collect();
+        let probe = sample_batch(&eps, &qs, &cfg.spec, 4, 8, 1.0, &mut Rng::new(3));
+        // Per chunk action o: the joint MSE of the head's output at each valid tick of the probe
+        // segments, with the whole history as context (the same tensors training builds).
+        let err = |tr: &Trainer| -> Vec<f32> {
+            let dev = Device::flex();
+            let m = tr.model();
+            let (b, t, d, l) = (4, 8, 16, 4);
+            let pixels = tensor(probe.pixels.clone(), [b * t, 3, 32, 32], &dev);
+            let q = tensor(crate::data::per_frame(&probe.q, d, t), [b * t, d], &dev);
+            let e = host(m.encoder.forward(pixels, q));
+            let mut sums = vec![0.0; k];
+            let mut count = 0.0;
+            for bi in 0..b {
+                for tau in (l - 1)..t {
+                    if !probe.valid[bi * t + tau] {
+                        continue;
+                    }
+                    let st = tau + 1 - l;
+                    let frames: Vec<f32> = (st..=tau)
+                        .flat_map(|i| e[(bi * t + i) * d..(bi * t + i + 1) * d].to_vec())
+                        .collect();
+                    let mut acts = vec![0.0; l * a];
+                    for slot in 0..l - 1 {
+                        let src = (bi * t + st + slot) * a;
+                        acts[slot * a..(slot + 1) * a]
+                            .copy_from_slice(&probe.actions[src..src + a]);
+                    }
+                    let goal = Tensor::zeros([1, d], &dev);
+                    let out = host(m.actor.forward(
+                        goal,
+                        tensor(frames, [1, l, d], &dev),
+                        tensor(acts, [1, l, a], &dev),
+                        None,
+                    ));
+                    let pred = &out[(l - 1) * k * a..l * k * a];
+                    let tgt = &probe.targets[(bi * t + tau) * k * a..(bi * t + tau + 1) * k * a];
+                    for (o, sum) in sums.iter_mut().enumerate() {
+                        *sum += (0..a - 1)
+                            .map(|j| (pred[o * a + j] - tgt[o * a + j]).powi(2))
+                            .sum::<f32>();
+                    }
+                    count += 1.0;
+                }
+            }
+            sums.iter().map(|s| s / count).collect()
+        };
+        let before = err(&tr);
+        let rows: Vec<LogRow> = (0..150).map(|_| tr.step(&eps)).collect();
+        let after = err(&tr);
+        let mse: Vec<f32> = rows.iter().map(|r| r.action_mse).collect();
+        assert!(
+            mean(&mse[140..]) < 0.5 * mean(&mse[..10]),
+            "joint loss {mse:?}"
+        );
+        for o in 0..k {
+            assert!(
+                after[o] < 0.5 * before[o],
+                "chunk action {o}: joint error {} → {}",
+                before[o],
+                after[o]
+            );
+        }
     }
 
     #[test]

@@ -353,6 +353,20 @@ fn bad_input_is_refused_with_a_reason() {
         "{err}"
     );
 
+    // A chunk of no actions: refused by the spec's check, naming the field, before any data.
+    let out = bin()
+        .args(["fit", "--data", "x", "--out"])
+        .arg(tmp.path().join("r"))
+        .args(["--action-chunk", "0"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("action_chunk") && err.contains("1 to 64"),
+        "{err}"
+    );
+    assert!(!tmp.path().join("r").exists());
+
     let out = bin()
         .args(["eval", "--run"])
         .arg(tmp.path())

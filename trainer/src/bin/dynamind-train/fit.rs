@@ -111,6 +111,10 @@ pub struct FitArgs {
     /// way from the last command toward them each tick).
     #[arg(long)]
     action_horizon: Option<u8>,
+    /// Actions the act head predicts per tick, k (action chunking: each tick uses the mean of the
+    /// k chunks' predictions for it; 1 = one action per tick; the runtime refuses k > 1).
+    #[arg(long)]
+    action_chunk: Option<u8>,
     /// Segments per batch.
     #[arg(long)]
     batch: Option<usize>,
@@ -288,6 +292,9 @@ fn build_config(a: &FitArgs) -> anyhow::Result<TrainConfig> {
     }
     if let Some(h) = a.action_horizon {
         cfg.spec.action_horizon = h;
+    }
+    if let Some(k) = a.action_chunk {
+        cfg.spec.action_chunk = k;
     }
     if let Some(b) = a.batch {
         cfg.batch = b;
