@@ -603,20 +603,9 @@ mod tests {
         let mut rng = Rng::new(0);
         // start_prob 1: the segment starts at tick 0 and runs 2 ticks past the episode's end.
         let b = sample_batch(&eps, &qs, &spec, 1, 8, 1.0, &mut rng);
+        targets_are_the_labels_ahead(&b, ep, 3, 1);
         for tau in 0..8 {
             let i = tau.min(5);
-            let ahead = (i + 2).min(5);
-            let got = &b.targets[tau * a..(tau + 1) * a];
-            assert_eq!(
-                &got[..a - 1],
-                &ep.actions[ahead * a..ahead * a + a - 1],
-                "tick {tau}"
-            );
-            assert_eq!(
-                got[a - 1],
-                ep.actions[i * a + a - 1],
-                "gripper at tick {tau}"
-            );
             assert_eq!(
                 &b.actions[tau * a..(tau + 1) * a],
                 &ep.actions[i * a..(i + 1) * a]
@@ -648,6 +637,30 @@ mod tests {
         }
     }
 
+    /// Batch `b` is one segment of 8 ticks from the start of `ep` (6 ticks), cut with
+    /// `action_horizon` `h` and `action_chunk` `k`: chunk action `o` of tick `τ` must aim at the
+    /// joint command `h − 1 + o` ticks later and the gripper `o` ticks later, both clamped to the
+    /// episode's last tick (padded ticks repeat the last).
+    fn targets_are_the_labels_ahead(b: &Batch, ep: &Episode, h: usize, k: usize) {
+        let a = ep.actions.len() / ep.steps;
+        assert_eq!(b.targets.len(), 8 * k * a);
+        for tau in 0..8 {
+            let i = tau.min(5);
+            for o in 0..k {
+                let got = &b.targets[(tau * k + o) * a..(tau * k + o + 1) * a];
+                let ahead = (i + h - 1 + o).min(5);
+                let grip = (i + o).min(5);
+                let what = format!("tick {tau}, chunk action {o}");
+                assert_eq!(
+                    &got[..a - 1],
+                    &ep.actions[ahead * a..ahead * a + a - 1],
+                    "{what}"
+                );
+                assert_eq!(got[a - 1], ep.actions[grip * a + a - 1], "gripper: {what}");
+            }
+        }
+    }
+
     #[test]
     fn a_chunk_target_holds_the_next_k_labels_clamped_at_the_end() {
         // k = 3 with H = 2: chunk action o aims at the joint command 1 + o ticks later and the
@@ -663,29 +676,13 @@ mod tests {
         let a = spec.action_dim();
         let qs = vec![vec![0.0; usize::from(spec.embed_dim)]];
         let b = sample_batch(&eps, &qs, &spec, 1, 8, 1.0, &mut Rng::new(0));
-        assert_eq!(b.targets.len(), 8 * 3 * a);
         let one = ModelSpec {
             action_chunk: 1,
             ..spec.clone()
         };
         let b1 = sample_batch(&eps, &qs, &one, 1, 8, 1.0, &mut Rng::new(0));
+        targets_are_the_labels_ahead(&b, ep, 2, 3);
         for tau in 0..8 {
-            let i = tau.min(5);
-            for o in 0..3 {
-                let got = &b.targets[(tau * 3 + o) * a..(tau * 3 + o + 1) * a];
-                let ahead = (i + 1 + o).min(5);
-                let grip = (i + o).min(5);
-                assert_eq!(
-                    &got[..a - 1],
-                    &ep.actions[ahead * a..ahead * a + a - 1],
-                    "tick {tau}, chunk action {o}"
-                );
-                assert_eq!(
-                    got[a - 1],
-                    ep.actions[grip * a + a - 1],
-                    "gripper {tau} {o}"
-                );
-            }
             assert_eq!(
                 &b.targets[tau * 3 * a..(tau * 3 + 1) * a],
                 &b1.targets[tau * a..(tau + 1) * a],
