@@ -1433,11 +1433,9 @@ mod tests {
     fn a_chunked_tiny_model_learns_every_action_of_its_chunk() {
         let _serial = crate::serial_test();
         // k = 3: the action loss is over all three actions of each trained tick's chunk, and it
-        // falls on each of them, the later ones included. BC, so that the goal is zeros and the
-        // probe below feeds the actor what training does.
+        // falls on each of them, the later ones included.
         let (mut cfg, eps) = tiny_run(150);
         cfg.spec.action_chunk = 3;
-        cfg.spec.variant = Variant::Bc;
         cfg.validate().unwrap();
         let (a, k) = (cfg.spec.action_dim(), 3);
         let mut tr = Trainer::new(cfg.clone(), &eps);
@@ -1445,48 +1443,42 @@ mod tests {
             .iter()
             .map(|e| crate::data::embed_instruction(&e.instruction, 16))
             .collect();
-        let probe = sample_batch(&eps, &qs, &cfg.spec, 4, 8, 1.0, &mut Rng::new(3));
-        // Per chunk action o: the joint MSE of the head's output at each valid tick of the probe
-        // segments, with the whole history as context (the same tensors training builds).
+        // Per chunk action o: the joint MSE of the head's output at every tick of the episodes,
+        // teacher-forced through the inference stepper (the recorded history fed back), against
+        // the chunk targets training cuts from the same episode.
         let err = |tr: &Trainer| -> Vec<f32> {
-            let dev = Device::flex();
-            let m = tr.model();
-            let (b, t, d, l) = (4, 8, 16, 4);
-            let pixels = tensor(probe.pixels.clone(), [b * t, 3, 32, 32], &dev);
-            let q = tensor(crate::data::per_frame(&probe.q, d, t), [b * t, d], &dev);
-            let e = host(m.encoder.forward(pixels, q));
+            let (dev, spec) = (Device::flex(), &cfg.spec);
+            let starts: Vec<Vec<f32>> = eps.iter().map(|e| e.start_joints().to_vec()).collect();
+            let mut st = crate::infer::Stepper::new(tr.model(), spec, &qs, &starts, &dev, 0);
+            let targets: Vec<Vec<f32>> = (0..eps.len())
+                .map(|i| {
+                    let one = (std::slice::from_ref(&eps[i]), std::slice::from_ref(&qs[i]));
+                    let steps = eps[i].steps;
+                    sample_batch(one.0, one.1, spec, 1, steps, 1.0, &mut Rng::new(0)).targets
+                })
+                .collect();
+            let (px, j) = (3 * 32 * 32, a - 1);
             let mut sums = vec![0.0; k];
             let mut count = 0.0;
-            for bi in 0..b {
-                for tau in (l - 1)..t {
-                    if !probe.valid[bi * t + tau] {
-                        continue;
-                    }
-                    let st = tau + 1 - l;
-                    let frames: Vec<f32> = (st..=tau)
-                        .flat_map(|i| e[(bi * t + i) * d..(bi * t + i + 1) * d].to_vec())
-                        .collect();
-                    let mut acts = vec![0.0; l * a];
-                    for slot in 0..l - 1 {
-                        let src = (bi * t + st + slot) * a;
-                        acts[slot * a..(slot + 1) * a]
-                            .copy_from_slice(&probe.actions[src..src + a]);
-                    }
-                    let goal = Tensor::zeros([1, d], &dev);
-                    let out = host(m.actor.forward(
-                        goal,
-                        tensor(frames, [1, l, d], &dev),
-                        tensor(acts, [1, l, a], &dev),
-                        None,
-                    ));
-                    let pred = &out[(l - 1) * k * a..l * k * a];
-                    let tgt = &probe.targets[(bi * t + tau) * k * a..(bi * t + tau + 1) * k * a];
+            for t in 0..eps[0].steps {
+                let images: Vec<u8> = eps
+                    .iter()
+                    .flat_map(|e| e.frames[t * px..(t + 1) * px].to_vec())
+                    .collect();
+                let joints: Vec<f32> = eps
+                    .iter()
+                    .flat_map(|e| e.joints[t * j..(t + 1) * j].to_vec())
+                    .collect();
+                for (i, r) in st.step(&images, &joints).iter().enumerate() {
+                    let tgt = &targets[i][t * k * a..(t + 1) * k * a];
                     for (o, sum) in sums.iter_mut().enumerate() {
-                        *sum += (0..a - 1)
-                            .map(|j| (pred[o * a + j] - tgt[o * a + j]).powi(2))
+                        *sum += (0..j)
+                            .map(|v| (r.chunk[o * a + v] - tgt[o * a + v]).powi(2))
                             .sum::<f32>();
                     }
                     count += 1.0;
+                    let sent = &eps[i].actions[t * a..(t + 1) * a];
+                    st.force_command(i, sent, &sent[..j]);
                 }
             }
             sums.iter().map(|s| s / count).collect()
