@@ -110,7 +110,8 @@ fn run_episode(
             ],
             outputs: vec![],
         };
-        let action = check::run(&plans[&GraphRole::Act], spec, GraphRole::Act, &ac_case)?.remove(0);
+        let chunk = check::run(&plans[&GraphRole::Act], spec, GraphRole::Act, &ac_case)?.remove(0);
+        let action = rings.act_output(&chunk);
         got.extend_from_slice(&action);
         rings.feed_back(&action);
     }

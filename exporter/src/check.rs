@@ -98,7 +98,8 @@ pub struct OutputError {
 pub struct Parity {
     /// Per output.
     pub outputs: Vec<OutputError>,
-    /// For the act graph: fraction of cases whose gripper decision (`logit > 0`) matches.
+    /// For the act graph: fraction of gripper decisions (`logit > 0`) that match, one per case
+    /// and action of its chunk (`ModelSpec::action_chunk`).
     pub gripper_agreement: Option<f32>,
 }
 
@@ -113,7 +114,7 @@ pub fn parity(
     let mut max = vec![0f32; outs.len()];
     let mut sum = vec![0f64; outs.len()];
     let mut count = vec![0usize; outs.len()];
-    let mut agree = 0usize;
+    let (mut agree, mut decisions) = (0usize, 0usize);
     for case in cases {
         let got = run(plan, spec, role, case)?;
         for (o, (g, want)) in got.iter().zip(&case.outputs).enumerate() {
@@ -126,11 +127,16 @@ pub fn parity(
             }
         }
         if role == GraphRole::Act {
-            let (g, w) = (
-                got[0].last().copied().unwrap_or(0.0),
-                case.outputs[0].last().copied().unwrap_or(0.0),
-            );
-            agree += usize::from(gripper_closes(g) == gripper_closes(w));
+            // Every action's gripper logit (one per action of a chunk, the last of each).
+            let a = spec.action_dim();
+            let grippers = |v: &[f32]| v.iter().skip(a - 1).step_by(a).copied().collect::<Vec<_>>();
+            for (g, w) in grippers(&got[0])
+                .into_iter()
+                .zip(grippers(&case.outputs[0]))
+            {
+                agree += usize::from(gripper_closes(g) == gripper_closes(w));
+                decisions += 1;
+            }
         }
     }
     Ok(Parity {
@@ -143,8 +149,7 @@ pub fn parity(
                 mean_abs: (sum[o] / count[o].max(1) as f64) as f32,
             })
             .collect(),
-        gripper_agreement: (role == GraphRole::Act)
-            .then(|| agree as f32 / cases.len().max(1) as f32),
+        gripper_agreement: (role == GraphRole::Act).then(|| agree as f32 / decisions.max(1) as f32),
     })
 }
 

@@ -211,12 +211,16 @@ fn golden_tensors(spec: &ModelSpec, w: &Weights, seed: u64) -> Result<Vec<Named>
                 Variant::LanguageGoal => goal = q.clone(),
             }
             let (fr, ac, m) = rings.act_inputs();
-            let action = r.act(&goal, &fr, &ac, &m);
+            let chunk = r.act(&goal, &fr, &ac, &m);
+            let action = rings.act_output(&chunk);
             push("act.goal", &goal);
             push("act.frames", &fr);
             push("act.actions", &ac);
             push("act.mask", &m);
             push("act.action", &action);
+            if spec.action_chunk > 1 {
+                push("act.action_chunk", &chunk);
+            }
             rings.feed_back(&action);
         }
         out.push((

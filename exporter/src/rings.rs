@@ -4,7 +4,7 @@
 //! tract plans); the runtime's engine keeps its own preallocated rings.
 
 use dynamind_firmware_config::model::{
-    FUSION_EPS, ModelSpec, Variant, gripper_fed_back, joint_command,
+    FUSION_EPS, ModelSpec, Variant, ensemble, gripper_fed_back, joint_command,
 };
 use std::collections::VecDeque;
 
@@ -20,6 +20,9 @@ pub struct Rings {
     frames: VecDeque<Vec<f32>>,
     actions: VecDeque<Vec<f32>>,
     dynamics: VecDeque<Vec<f32>>,
+    /// The act graph's outputs of the last `min(t, action_chunk)` ticks, oldest first.
+    chunks: VecDeque<Vec<f32>>,
+    chunk: usize,
     sum_e: Vec<f32>,
     sum_w: f32,
     in_window: usize,
@@ -42,6 +45,8 @@ impl Rings {
             frames: VecDeque::new(),
             actions: VecDeque::new(),
             dynamics: VecDeque::new(),
+            chunks: VecDeque::new(),
+            chunk: usize::from(spec.action_chunk.max(1)),
             sum_e: vec![0.0; usize::from(spec.embed_dim)],
             sum_w: 0.0,
             in_window: 0,
@@ -108,7 +113,19 @@ impl Rings {
         (fr, ac, m)
     }
 
-    /// Step 5: the act graph's `action` becomes the tick's command (joints `1/H` of the way from
+    /// Step 4's end: keeps the act graph's output `chunk` (`action_chunk·A`) and returns the
+    /// tick's action `[A]`, the ensemble of the kept chunks (with `action_chunk` 1, `chunk`).
+    pub fn act_output(&mut self, chunk: &[f32]) -> Vec<f32> {
+        if self.chunks.len() == self.chunk {
+            self.chunks.pop_front();
+        }
+        self.chunks.push_back(chunk.to_vec());
+        let mut action = vec![0f32; self.a];
+        ensemble(self.chunks.iter().rev().map(Vec::as_slice), &mut action);
+        action
+    }
+
+    /// Step 5: the tick's `action` ([`Rings::act_output`]) becomes the tick's command (joints `1/H` of the way from
     /// the last command, the gripper as its decision), which fills the newest action slot.
     pub fn feed_back(&mut self, action: &[f32]) {
         let a = self.a;

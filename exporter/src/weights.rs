@@ -133,8 +133,10 @@ pub fn expected_tensors(spec: &ModelSpec) -> Vec<(String, Vec<usize>)> {
     }
     out.push(("actor.ln_f.gamma".into(), vec![d]));
     out.push(("actor.ln_f.beta".into(), vec![d]));
-    out.push(("actor.head.weight".into(), vec![d, a]));
-    out.push(("actor.head.bias".into(), vec![a]));
+    // With action_chunk k > 1 the head predicts k actions.
+    let ka = a * usize::from(spec.action_chunk.max(1));
+    out.push(("actor.head.weight".into(), vec![d, ka]));
+    out.push(("actor.head.bias".into(), vec![ka]));
     out
 }
 

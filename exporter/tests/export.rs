@@ -611,6 +611,48 @@ fn baseline_variants_export_without_a_reason_graph() {
 }
 
 #[test]
+fn a_chunked_act_graph_outputs_every_action_of_the_chunk_in_both_precisions() {
+    // action_chunk 3: the act graph's one output is `action_chunk` [1, 3·A], every value
+    // checked against the reference's, in fp32 and int8, and the golden's `act.action` is the
+    // tick's ensemble of those chunks, not their first action.
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = ModelSpec {
+        action_chunk: 3,
+        ..tiny_spec()
+    };
+    let a = spec.action_dim();
+    let run = run_dir(tmp.path(), &spec, 17);
+    for (precision, bound) in [(Precision::Fp32, 1e-4), (Precision::Int8, 0.25)] {
+        let out = tmp.path().join(format!("{precision:?}"));
+        let report = export(&run, &out, &opts(precision)).unwrap();
+        let act = report
+            .graphs
+            .iter()
+            .find(|g| g.role == GraphRole::Act)
+            .unwrap();
+        assert_eq!(act.parity.outputs[0].name, "action_chunk");
+        let m = check_bundle_against_golden(&run, &out, bound);
+        let entry = m.graph(GraphRole::Act).unwrap();
+        assert_eq!(entry.outputs[0].shape, vec![1, 3 * a], "{precision:?}");
+    }
+    let st_bytes = std::fs::read(run.join(GOLDEN_FILE)).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&st_bytes).unwrap();
+    let f = |n: &str| dynamind_exporter::weights::f32_values(st.tensor(n).unwrap().data());
+    let (chunks, means) = (f("ep0.act.action_chunk"), f("ep0.act.action"));
+    let t = means.len() / a;
+    assert_eq!(chunks.len(), t * 3 * a);
+    // Tick 2 by hand: action 0 of its chunk, 1 of tick 1's and 2 of tick 0's.
+    for v in 0..a {
+        let want = (chunks[2 * 3 * a + v] + chunks[3 * a + a + v] + chunks[2 * a + v]) / 3.0;
+        assert!((means[2 * a + v] - want).abs() < 1e-6, "value {v}");
+    }
+    assert!(
+        (1..t).any(|i| (means[i * a] - chunks[i * 3 * a]).abs() > 1e-3),
+        "the mean is not the newest chunk's first action"
+    );
+}
+
+#[test]
 fn equal_weighting_scores_every_frame_one() {
     let tmp = tempfile::tempdir().unwrap();
     let spec = ModelSpec {

@@ -28,7 +28,11 @@
 //!    learned timestep embedding per slot, LayerNorm and a causal mask; `action [1, A]` is the
 //!    head's output at the newest frame token. With [`ModelSpec::proprio`] the act graph also
 //!    takes the arm's measured joint positions at this tick (see [`Proprio`]; the trainer's eval
-//!    does this, the exporter and the runtime refuse such a spec for now).
+//!    does this, the exporter and the runtime refuse such a spec for now). With
+//!    [`ModelSpec::action_chunk`] `k > 1` the head predicts `k` actions at once and the graph's
+//!    output is `action_chunk [1, k·A]` instead (action `o` is for the tick `o` later); the
+//!    tick's action `[A]` is then [`ensemble`]'s mean of every chunk's prediction for this tick,
+//!    over the chunks of the last `min(t + 1, k)` ticks, and everything below uses that mean.
 //! 5. The action is `A = joints + 1` values: joint position targets in radians (absolute), then the
 //!    gripper logit (`> 0` = close). The joint targets aim `H = action_horizon` ticks ahead: the
 //!    tick's joint command is `c_t = c_{t−1} + (a_t − c_{t−1}) / H` ([`joint_command`]), with
@@ -71,8 +75,10 @@ pub mod io {
     pub const ACTIONS: &str = "actions";
     /// act graph input: f32 `[1, L]`.
     pub const MASK: &str = "mask";
-    /// act graph output: f32 `[1, A]`.
+    /// act graph output: f32 `[1, A]` (`ModelSpec::action_chunk` 1).
     pub const ACTION: &str = "action";
+    /// act graph output: f32 `[1, k·A]`, `k = ModelSpec::action_chunk > 1`: the next `k` actions.
+    pub const ACTION_CHUNK: &str = "action_chunk";
 }
 
 /// Which model family a bundle holds (the paper's method and its baselines).
@@ -205,8 +211,8 @@ pub struct ModelSpec {
     /// first for this tick and action `o` for the tick `o` later. The action a tick uses is the
     /// mean, per value (the gripper as its logit), of every prediction made for it: at tick `t`,
     /// action `o` of the chunks predicted at ticks `t − o`, `0 ≤ o < k`, `o ≤ t`. `k = 1` is one
-    /// action per tick, the meaning of every spec written before the field existed. Trained and
-    /// evaluated by the trainer; the exporter and the runtime refuse `k > 1` for now.
+    /// action per tick, the meaning of every spec written before the field existed. With
+    /// `k > 1` the act graph's output is [`io::ACTION_CHUNK`] and the tick acts on [`ensemble`].
     #[serde(default = "one_tick")]
     pub action_chunk: u8,
     /// Instruction encoder.
@@ -260,6 +266,29 @@ pub fn gripper_closes(logit: f32) -> bool {
 /// open, not the logit.
 pub fn gripper_fed_back(logit: f32) -> f32 {
     if gripper_closes(logit) { 1.0 } else { 0.0 }
+}
+
+/// Temporal ensembling (`ModelSpec::action_chunk`, step 4 of the module docs): writes into `out`
+/// (`A` values) the mean, per value, of action `o` of the chunk predicted `o` ticks ago, for every
+/// chunk given. `newest_first` yields the kept chunks (`k·A` values each, at most `k`), the one
+/// predicted this tick first. With one chunk, `out` is its first action, bit for bit. The one
+/// place it is written: the trainer's inference and the runtime's tick both call it.
+pub fn ensemble<'a>(newest_first: impl IntoIterator<Item = &'a [f32]>, out: &mut [f32]) {
+    let a = out.len();
+    let mut n = 0usize;
+    for (age, chunk) in newest_first.into_iter().enumerate() {
+        let action = &chunk[age * a..(age + 1) * a];
+        if age == 0 {
+            out.copy_from_slice(action);
+        } else {
+            out.iter_mut().zip(action).for_each(|(o, v)| *o += v);
+        }
+        n += 1;
+    }
+    if n > 1 {
+        let n = n as f32;
+        out.iter_mut().for_each(|v| *v /= n);
+    }
 }
 
 /// Conv kernel size of the image encoder.
@@ -324,12 +353,6 @@ impl ModelSpec {
             return e(
                 "proprio",
                 "none (no act graph takes the measured joints yet; train without proprio to deploy)",
-            );
-        }
-        if self.action_chunk != 1 {
-            return e(
-                "action_chunk",
-                "1 (no act graph predicts action chunks yet; train with action_chunk 1 to deploy)",
             );
         }
         None
@@ -662,7 +685,12 @@ mod manifest {
                         t(ACTIONS, DType::F32, &[1, l, a]),
                         t(MASK, DType::F32, &[1, l]),
                     ],
-                    vec![t(ACTION, DType::F32, &[1, a])],
+                    if self.action_chunk > 1 {
+                        let k = usize::from(self.action_chunk);
+                        vec![t(ACTION_CHUNK, DType::F32, &[1, k * a])]
+                    } else {
+                        vec![t(ACTION, DType::F32, &[1, a])]
+                    },
                 ),
             }
         }
@@ -746,16 +774,46 @@ pub(crate) mod tests {
                     ..spec()
                 },
             ),
-            (
-                "action_chunk",
-                ModelSpec {
-                    action_chunk: 4,
-                    ..spec()
-                },
-            ),
         ] {
             s.validate().unwrap();
             assert_eq!(s.not_deployable().map(|e| e.field), Some(field));
+        }
+    }
+
+    #[test]
+    fn a_chunk_ensemble_is_the_mean_of_every_prediction_for_the_tick() {
+        // By hand, A = 2, k = 3: the newest chunk's action 0, the previous tick's chunk's action
+        // 1 and the chunk of two ticks ago's action 2.
+        let newest = [1.0, 2.0, 10.0, 20.0, 100.0, 200.0];
+        let prev = [3.0, 4.0, 5.0, 6.0, 300.0, 400.0];
+        let oldest = [7.0, 8.0, 9.0, 10.0, 11.0, -3.0];
+        let mut out = [f32::NAN; 2];
+        ensemble([&newest[..], &prev, &oldest], &mut out);
+        assert_eq!(out, [(1.0 + 5.0 + 11.0) / 3.0, (2.0 + 6.0 - 3.0) / 3.0]);
+        // One chunk (the first tick, or k = 1): its first action exactly, -0.0 included.
+        ensemble([&[-0.0f32, 0.1, 9.0, 9.0][..]], &mut out);
+        assert_eq!(
+            out.map(f32::to_bits),
+            [(-0.0f32).to_bits(), 0.1f32.to_bits()]
+        );
+        // A chunked spec is deployable, and its act graph outputs the whole chunk.
+        let s = ModelSpec {
+            action_chunk: 4,
+            ..spec()
+        };
+        assert_eq!(s.not_deployable(), None);
+        #[cfg(feature = "std")]
+        {
+            let (_, out) = s.expected_io(GraphRole::Act);
+            assert_eq!(out[0].name, io::ACTION_CHUNK);
+            assert_eq!(out[0].shape, [1, 16]);
+            let one = ModelSpec {
+                action_chunk: 1,
+                ..spec()
+            };
+            let (_, out) = one.expected_io(GraphRole::Act);
+            assert_eq!(out[0].name, io::ACTION);
+            assert_eq!(out[0].shape, [1, 4]);
         }
     }
 

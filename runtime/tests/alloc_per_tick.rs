@@ -74,13 +74,19 @@ fn count<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
 
 #[test]
 fn steady_state_ticks_make_no_allocations_of_their_own() {
-    let fx = common::bundle(&tiny_spec(), 3, Precision::Fp32);
+    // Chunks of 3 actions, so the chunk ring and its ensemble are part of every counted tick
+    // (with action_chunk 1 the same ring holds one chunk).
+    let spec = dynamind_firmware_config::model::ModelSpec {
+        action_chunk: 3,
+        ..tiny_spec()
+    };
+    let fx = common::bundle(&spec, 3, Precision::Fp32);
     let episodes = common::golden(&fx.run);
     let images: Vec<Vec<u8>> = episodes.iter().flat_map(|e| e.images.clone()).collect();
     let mut engine = Engine::load(&fx.bundle).unwrap();
     engine.reset(&episodes[0].instruction).unwrap();
 
-    // Warm up past the point where every ring is full (L frames, K windows).
+    // Warm up past the point where every ring is full (L frames, K windows, 3 chunks).
     let warm = usize::from(fx.spec.context)
         .max(usize::from(fx.spec.max_windows) * usize::from(fx.spec.window))
         + 2;

@@ -107,6 +107,47 @@ fn a_horizon_bundle_steps_from_the_arm_and_matches_golden() {
 }
 
 #[test]
+fn a_chunked_bundle_acts_on_the_mean_of_every_chunk_and_matches_golden() {
+    // action_chunk 3: the act graph predicts 3 actions per tick and each tick acts on the mean of
+    // the predictions made for it (the golden's `act.action`), which is what is sent and fed back.
+    let spec = ModelSpec {
+        action_chunk: 3,
+        ..tiny_spec()
+    };
+    let fx = common::bundle(&spec, 19, Precision::Fp32);
+    let episodes = common::golden(&fx.run);
+    let mut engine = Engine::load(&fx.bundle).unwrap();
+    assert!(max_error(&mut engine, &episodes) <= 1e-4);
+    // The mean is not the newest chunk's first action, so acting on that alone would fail above.
+    let bytes = std::fs::read(fx.run.join("golden.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let chunks =
+        dynamind_exporter::weights::f32_values(st.tensor("ep0.act.action_chunk").unwrap().data());
+    let a = spec.action_dim();
+    let first_of_newest = |t: usize| chunks[t * 3 * a];
+    let ep = &episodes[0];
+    assert!(
+        (1..ep.actions.len()).any(|t| (ep.actions[t][0] - first_of_newest(t)).abs() > 1e-3),
+        "the golden mean equals the newest chunk's first action on every tick"
+    );
+    // A spec that claims chunks its act graph does not output is refused at load, by name.
+    let one = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let path = one.bundle.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["spec"]["action_chunk"] = serde_json::json!(3);
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let msg = Engine::load(&one.bundle)
+        .err()
+        .expect("must refuse")
+        .to_string();
+    assert!(
+        msg.contains("act.outputs") && msg.contains("action_chunk"),
+        "{msg}"
+    );
+}
+
+#[test]
 fn reset_between_episodes_gives_identical_actions() {
     let fx = common::bundle(&tiny_spec(), 8, Precision::Fp32);
     let ep = &common::golden(&fx.run)[0];

@@ -81,6 +81,9 @@ fn sim_data_trains_exports_to_int8_and_drives_the_sim_arm_over_can() {
     // 1. Demonstrations from the sim's scripted expert, in the data set format of CONTRACTS §1.
     let mut spec = tiny_spec();
     spec.joints = u8::try_from(cfg.arm.joints.len()).unwrap();
+    // The default's action chunks: the act graph predicts k actions and each tick acts on the
+    // mean of every chunk's prediction for it, through every stage below.
+    spec.action_chunk = dynamind_firmware_config::model::ModelSpec::demo().action_chunk;
     let camera = Camera::new(
         usize::from(spec.image_height),
         usize::from(spec.image_width),

@@ -184,6 +184,16 @@ pub fn write_golden(
         );
         push("act.mask", Dtype::F32, vec![t, l], cat(&|r| &r.mask));
         push("act.action", Dtype::F32, vec![t, a], cat(&|r| &r.action));
+        if spec.action_chunk > 1 {
+            // The act graph's own output (`io::ACTION_CHUNK`); `act.action` is the tick's mean.
+            let k = usize::from(spec.action_chunk);
+            push(
+                "act.action_chunk",
+                Dtype::F32,
+                vec![t, k * a],
+                cat(&|r| &r.chunk),
+            );
+        }
         let mut start = Vec::new();
         f32s(&mut start, &ep.start_joints);
         push("start_joints", Dtype::F32, vec![a - 1], start);

@@ -10,7 +10,7 @@ use crate::model::{DynaMind, newest_slot_proprio, pick_per_row};
 use crate::rng::Rng;
 use burn::tensor::Device;
 use dynamind_firmware_config::model::{
-    FUSION_EPS, ModelSpec, Proprio, Variant, Weighting, gripper_fed_back, joint_command,
+    FUSION_EPS, ModelSpec, Proprio, Variant, Weighting, ensemble, gripper_fed_back, joint_command,
 };
 use std::collections::VecDeque;
 
@@ -301,7 +301,8 @@ impl<'m> Stepper<'m> {
                 row.chunks.pop_front();
             }
             row.chunks.push_back(chunk.to_vec());
-            let raw = &ensemble(&row.chunks, a);
+            let raw = &mut vec![0.0; a];
+            ensemble(row.chunks.iter().rev().map(Vec::as_slice), raw);
             let mut taken = vec![0.0; a];
             joint_command(raw, &row.last, s.action_horizon, &mut taken[..a - 1]);
             taken[a - 1] = gripper_fed_back(raw[a - 1]);
@@ -322,21 +323,6 @@ impl<'m> Stepper<'m> {
         }
         recs
     }
-}
-
-/// Temporal ensembling (`ModelSpec::action_chunk`): this tick's action `[A]` is the mean of
-/// action `o` of the chunk predicted `o` ticks ago, over the `chunks` kept (oldest first, the
-/// newest last, each `[k·A]`). With one chunk of one action it is that action, bit for bit.
-pub fn ensemble(chunks: &VecDeque<Vec<f32>>, a: usize) -> Vec<f32> {
-    let mut out = vec![0.0; a];
-    for (age, c) in chunks.iter().rev().enumerate() {
-        for (o, v) in out.iter_mut().zip(&c[age * a..(age + 1) * a]) {
-            *o += v;
-        }
-    }
-    let n = chunks.len() as f32;
-    out.iter_mut().for_each(|v| *v /= n);
-    out
 }
 
 /// The command an action asks for when `H = 1`: joint targets and the gripper as 1.0 (close) /
@@ -455,15 +441,7 @@ mod tests {
     #[test]
     fn a_chunked_tick_acts_on_the_mean_of_every_chunk_predicting_it() {
         let _serial = crate::serial_test();
-        // By hand: two chunks of k = 2 actions (A = 2), oldest first. This tick's action is the
-        // mean of the newest chunk's action 0 and the older chunk's action 1.
-        let chunks = VecDeque::from([vec![1.0, 2.0, 3.0, 4.0], vec![5.0, 6.0, 7.0, 8.0]]);
-        assert_eq!(ensemble(&chunks, 2), [4.0, 5.0]);
-        assert_eq!(
-            ensemble(&VecDeque::from([vec![0.25, -1.5]]), 2),
-            [0.25, -1.5]
-        );
-        // In the stepper: k = 3, every tick's action (and so its command) is that mean over the
+        // (`model::ensemble` is checked by hand in firmware-config.) In the stepper: k = 3, every tick's action (and so its command) is that mean over the
         // chunks of the last min(t + 1, 3) ticks, and the gripper is decided on the mean logit.
         let spec = ModelSpec {
             action_chunk: 3,

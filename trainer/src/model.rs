@@ -577,6 +577,7 @@ pub fn tiny_spec() -> ModelSpec {
     s.conv_strides = heapless::Vec::from_slice(&[2, 2]).expect("2 ≤ 8");
     s.encoder_head = EncoderHead::Flatten;
     s.encoder_film = false;
+    s.action_chunk = 1;
     s
 }
 

@@ -115,7 +115,9 @@ pub struct StepInfo {
     pub reason_us: u32,
     /// Time in the act graph (µs).
     pub act_us: u32,
-    /// The raw action (joint targets, gripper logit); only `..action_len` is meaningful.
+    /// The tick's action before step 5 (joint targets, gripper logit): the act graph's output,
+    /// or with `action_chunk > 1` the mean of every chunk's prediction for the tick; only
+    /// `..action_len` is meaningful.
     pub action: [f32; MAX_JOINTS + 1],
     /// Length of the action.
     pub action_len: usize,
@@ -362,7 +364,7 @@ impl Graphs for TractGraphs {
         goal: &[f32],
         frames: &Ring,
         actions: &Ring,
-        action: &mut [f32],
+        chunk: &mut [f32],
     ) -> Result<(), EngineError> {
         let (goal_in, frames_in, actions_in, mask_in) = (0, 1, 2, 3);
         let act = &mut self.act;
@@ -370,7 +372,7 @@ impl Graphs for TractGraphs {
         act.with_input(frames_in, |buf| frames.copy_left_aligned(buf, None))?;
         act.with_input(actions_in, |buf| actions.copy_left_aligned(buf, None))?;
         act.with_input(mask_in, |mask| fill_mask(mask, frames.len()))?;
-        act.run(|out| action.copy_from_slice(&out[0][..action.len()]))
+        act.run(|out| chunk.copy_from_slice(&out[0][..chunk.len()]))
     }
 }
 
@@ -504,7 +506,7 @@ impl Engine {
     /// One control tick stepping from `last`: the joint command sent before this tick (the
     /// measured joint positions before the first). See the model docs, step 5: `last` replaces
     /// the engine's own previous command in the action history (they differ when the safety
-    /// filter clamped it); with `action_horizon = 1` this tick's command is the act graph's output.
+    /// filter clamped it); with `action_horizon = 1` this tick's command is the tick's action.
     pub fn step_from(&mut self, image: &[u8], last: &[f32]) -> Result<&[f32], EngineError> {
         if image.len() != self.image_len {
             return Err(EngineError::ImageSize {

@@ -1,5 +1,6 @@
 //! The tick of `dynamind_firmware_config::model` (module docs, steps 1–5), written once for every
-//! backend: the rings, the running fusion sums, when the reason graph runs and what is fed back.
+//! backend: the rings, the running fusion sums, when the reason graph runs, the ensemble of action
+//! chunks and what is fed back.
 //! A backend ([`Graphs`]: tract in [`super::Engine`], ONNX Runtime in the peer) only moves the
 //! rings into its input tensors and runs a graph, so the two engines cannot drift apart.
 //!
@@ -7,7 +8,7 @@
 
 use super::Ring;
 use dynamind_firmware_config::model::{
-    FUSION_EPS, ModelSpec, Variant, Weighting, gripper_fed_back, joint_command,
+    FUSION_EPS, ModelSpec, Variant, Weighting, ensemble, gripper_fed_back, joint_command,
 };
 use dynamind_firmware_config::{MAX_JOINTS, instruction};
 use std::time::Instant;
@@ -24,13 +25,14 @@ pub trait Graphs {
     fn frame(&mut self, image: &[u8], embedding: &mut [f32]) -> Result<f32, Self::Error>;
     /// reason: the dynamics ring (and its mask) → `goal` (`D`).
     fn reason(&mut self, dynamics: &Ring, goal: &mut [f32]) -> Result<(), Self::Error>;
-    /// act: goal, frame and action rings (and the frames' mask) → `action` (`A`).
+    /// act: goal, frame and action rings (and the frames' mask) → `chunk`, the graph's one output
+    /// (`k·A`, `k = ModelSpec::action_chunk`: `action`, or `action_chunk` when `k > 1`).
     fn act(
         &mut self,
         goal: &[f32],
         frames: &Ring,
         actions: &Ring,
-        action: &mut [f32],
+        chunk: &mut [f32],
     ) -> Result<(), Self::Error>;
 }
 
@@ -95,6 +97,9 @@ pub struct TickState {
     sum_w: f32,
     in_window: usize,
     goal: Box<[f32]>,
+    /// The act graph's outputs of the last `min(t, k)` ticks (`k·A` each, `k = action_chunk`).
+    chunks: Ring,
+    /// This tick's action: [`ensemble`] of `chunks` (with `k = 1` the act graph's output).
     action: Box<[f32]>,
     /// The joint command of `action` (step 5), then the gripper logit.
     command: Box<[f32]>,
@@ -108,6 +113,7 @@ impl TickState {
         let d = usize::from(spec.embed_dim);
         let a = spec.action_dim();
         let l = usize::from(spec.context);
+        let k = usize::from(spec.action_chunk.max(1));
         Self {
             variant: spec.variant,
             equal_weighting: spec.weighting == Weighting::Equal,
@@ -120,6 +126,7 @@ impl TickState {
             sum_w: 0.0,
             in_window: 0,
             goal: vec![0.0; d].into_boxed_slice(),
+            chunks: Ring::new(k, k * a),
             action: vec![0.0; a].into_boxed_slice(),
             command: vec![0.0; a].into_boxed_slice(),
             horizon: spec.action_horizon,
@@ -133,6 +140,7 @@ impl TickState {
         self.frames.clear();
         self.actions.clear();
         self.dynamics.clear();
+        self.chunks.clear();
         self.sum_e.fill(0.0);
         self.sum_w = 0.0;
         self.in_window = 0;
@@ -146,7 +154,8 @@ impl TickState {
         &self.goal
     }
 
-    /// The act graph's output of the last step (zeros before the first).
+    /// The action of the last step (zeros before the first): the act graph's output, or with
+    /// `action_chunk > 1` the mean of every chunk's prediction for the tick ([`ensemble`]).
     pub fn action(&self) -> &[f32] {
         &self.action
     }
@@ -249,10 +258,18 @@ impl TickState {
             Variant::Dynamind => GoalSource::Held,
         });
 
-        // 4. act on [g, e_0, a_0, …] from the rings.
+        // 4. act on [g, e_0, a_0, …] from the rings, into a new slot of the chunk ring (the
+        // oldest of k dropped); the tick's action is the mean of every kept chunk's prediction
+        // for it.
         let t0 = Instant::now();
-        graphs.act(&self.goal, &self.frames, &self.actions, &mut self.action)?;
+        let chunk = self.chunks.push();
+        graphs.act(&self.goal, &self.frames, &self.actions, chunk)?;
         report.act_us = us(t0);
+        let kept = self.chunks.len();
+        ensemble(
+            (0..kept).rev().map(|i| self.chunks.row(i)),
+            &mut self.action,
+        );
 
         // 5. the command (1/H of the way from `last`), fed back with the gripper as 1.0/0.0.
         joint_command(&self.action, last, self.horizon, &mut self.command[..g]);
@@ -290,6 +307,8 @@ mod tests {
         /// The action ring's first joint column at each act.
         joints: Vec<Vec<f32>>,
         n: u64,
+        /// Write chunk value `i` of act call `n` (from 1) as `100·n + i` instead.
+        ramp: bool,
     }
 
     impl Graphs for Fake {
@@ -322,6 +341,12 @@ mod tests {
             self.acts.push((f, a));
             self.joints
                 .push((0..actions.len()).map(|i| actions.row(i)[0]).collect());
+            if self.ramp {
+                for (i, v) in out.iter_mut().enumerate() {
+                    *v = 100.0 * self.n as f32 + i as f32;
+                }
+                return Ok(());
+            }
             out.fill(goal[0]);
             // Gripper logit alternates sign: fed back as 1.0 / 0.0.
             let last = out.len() - 1;
@@ -337,7 +362,47 @@ mod tests {
         s.context = 3;
         s.max_windows = 2;
         s.joints = 1;
+        s.action_chunk = 1;
         s
+    }
+
+    #[test]
+    fn a_chunked_tick_acts_on_the_mean_of_every_chunk_predicting_it() {
+        // k = 3, A = 2: act call n writes its chunk as 100·n + i, so action o of the chunk of n
+        // is 100·n + 2·o + v. At tick t (call t + 1) the action is the mean over the chunks of the
+        // last min(t + 1, 3) ticks of their action for t: by hand below.
+        let mut spec = spec();
+        spec.action_chunk = 3;
+        let mut st = TickState::new(&spec);
+        let mut g = Fake {
+            ramp: true,
+            ..Fake::default()
+        };
+        st.reset(&mut g, "x").unwrap();
+        let mut rep = TickReport::default();
+        let mut got = Vec::new();
+        let mut last = [0.0f32];
+        for px in 1..=5u8 {
+            let c = st.step(&mut g, &[px], &last, &mut rep).unwrap().to_vec();
+            assert_eq!(c[0], st.action()[0], "H = 1: the mean is sent");
+            last[0] = c[0];
+            got.push(st.action().to_vec());
+        }
+        let want = [
+            [100.0, 101.0],                                 // the first chunk alone
+            [(200.0 + 102.0) / 2.0, (201.0 + 103.0) / 2.0], // calls 2 and 1
+            [(300.0 + 202.0 + 104.0) / 3.0, (301.0 + 203.0 + 105.0) / 3.0], // 3, 2, 1
+            [(400.0 + 302.0 + 204.0) / 3.0, (401.0 + 303.0 + 205.0) / 3.0], // 4, 3, 2
+            [(500.0 + 402.0 + 304.0) / 3.0, (501.0 + 403.0 + 305.0) / 3.0], // 5, 4, 3
+        ];
+        assert_eq!(got, want);
+        // The action ring holds the sent means, the gripper as its decision.
+        assert_eq!(g.joints[4], vec![got[2][0], got[3][0], 0.0]);
+        assert_eq!(g.acts[4].1, vec![1.0, 1.0, 0.0]);
+        // A reset forgets the chunks: the next tick is its own chunk's first action.
+        st.reset(&mut g, "x").unwrap();
+        st.step(&mut g, &[1], &[0.0], &mut rep).unwrap();
+        assert_eq!(st.action(), [600.0, 601.0]);
     }
 
     #[test]

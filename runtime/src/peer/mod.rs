@@ -271,14 +271,14 @@ impl Graphs for PeerGraphs {
         goal: &[f32],
         frames: &Ring,
         actions: &Ring,
-        action: &mut [f32],
+        chunk: &mut [f32],
     ) -> Result<(), PeerError> {
         self.act.input_f32(0)?.copy_from_slice(goal);
         frames.copy_left_aligned(self.act.input_f32(1)?, None);
         actions.copy_left_aligned(self.act.input_f32(2)?, None);
         fill_mask(self.act.input_f32(3)?, frames.len());
         self.act
-            .run(|out| action.copy_from_slice(&out[0][..action.len()]))
+            .run(|out| chunk.copy_from_slice(&out[0][..chunk.len()]))
     }
 }
 
