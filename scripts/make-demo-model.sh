@@ -25,8 +25,12 @@
 # 2075 s beside another training, 3214 s beside release builds). runs/demo (since session 30,
 # 2026-12-24) is such a run (trainer run ad02-s0, `runs/compare-drop02/dynamind-s0`: 2467 s beside
 # another training) whose pre-training was loaded from runs/lab/plr4-s0, the same configuration
-# and seed pre-trained in session 20 (`fit --pretrained-from`; its key matched). Sessions 27-29's
-# runs/demo was the same recipe with action dropout 0.5 (`runs/compare-seg64/dynamind-s0`).
+# and seed pre-trained in session 20 (`fit --pretrained-from`; its key matched); sessions 27-29's
+# runs/demo was the same recipe with action dropout 0.5 (`runs/compare-seg64/dynamind-s0`). Since
+# session 40 (2026-12-25) runs/demo is this script's run as it stands, the recipe with action
+# chunks of 8 (trainer run k8-s0, `runs/compare-chunk8/dynamind-s0`, pre-trained inline beside
+# two other trainings and a test build: pre-training 1634 s, the frame table 115 s, 20 000 policy
+# steps in 2393 s at 1761 episode frames/s; 69 min from start to end).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-data/big3200}

@@ -303,7 +303,9 @@ impl ModelSpec {
     /// keypoints (spatial softmax). This is the spec of the trainer's default recipe, the one its
     /// README's results table measures best (FiLM is what lets the encoder find the named block).
     /// `C = 4` with `K = 16` is the interval sweep's best of C ∈ {2, 4, 8, 16} at the same 64
-    /// frames (`runs/compare-interval`).
+    /// frames (`runs/compare-interval`). The act graph predicts chunks of `k = 8` actions
+    /// (`action_chunk`; the trainer README's "Action chunking with temporal ensembling": bin 90 %
+    /// and zone 79 % against 65 % and 58 % with `k = 1`, seed 0).
     pub fn demo() -> Self {
         let mut conv_channels = heapless::Vec::new();
         let mut conv_strides = heapless::Vec::new();
@@ -332,7 +334,7 @@ impl ModelSpec {
             encoder_film: true,
             proprio: Proprio::None,
             action_horizon: 1,
-            action_chunk: 1,
+            action_chunk: 8,
             instruction_encoder: InstructionEncoder::HashV1,
         }
     }

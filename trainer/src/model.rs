@@ -845,7 +845,8 @@ mod tests {
         lin(&mut add, "actor.action_proj", 4, 128);
         add("actor.timestep", &[8, 128]);
         ln(&mut add, "actor.ln_in");
-        lin(&mut add, "actor.head", 128, 4);
+        // The default's chunks of 8 actions of 4 values.
+        lin(&mut add, "actor.head", 128, 8 * 4);
         want.sort();
         assert_eq!(got, want);
         // And they load back into the same architecture, refusing a different one.
