@@ -23,6 +23,18 @@ fn max_error(engine: &mut Engine, episodes: &[common::Episode]) -> f32 {
     worst
 }
 
+/// `Engine::load`'s error on the tiny fp32 fixture bundle whose manifest's `spec.{field}` was
+/// changed to `value` (the graphs left as exported).
+fn refused_with_spec(field: &str, value: serde_json::Value) -> EngineError {
+    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
+    let path = fx.bundle.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["spec"][field] = value;
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    Engine::load(&fx.bundle).err().expect("must refuse")
+}
+
 #[test]
 fn fp32_bundle_matches_golden_actions_within_1e_4() {
     let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
@@ -131,16 +143,7 @@ fn a_chunked_bundle_acts_on_the_mean_of_every_chunk_and_matches_golden() {
         "the golden mean equals the newest chunk's first action on every tick"
     );
     // A spec that claims chunks its act graph does not output is refused at load, by name.
-    let one = common::bundle(&tiny_spec(), 7, Precision::Fp32);
-    let path = one.bundle.join("manifest.json");
-    let mut m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    m["spec"]["action_chunk"] = serde_json::json!(3);
-    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
-    let msg = Engine::load(&one.bundle)
-        .err()
-        .expect("must refuse")
-        .to_string();
+    let msg = refused_with_spec("action_chunk", serde_json::json!(3)).to_string();
     assert!(
         msg.contains("act.outputs") && msg.contains("action_chunk"),
         "{msg}"
@@ -205,13 +208,7 @@ fn a_manifest_spec_the_runtime_cannot_run_is_refused_by_field() {
         ("weighting", serde_json::json!("random_frame")),
         ("proprio", serde_json::json!("residual")),
     ] {
-        let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
-        let path = fx.bundle.join("manifest.json");
-        let mut m: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        m["spec"][field] = value;
-        std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
-        let e = Engine::load(&fx.bundle).err().expect("must refuse");
+        let e = refused_with_spec(field, value);
         let msg = e.to_string();
         assert!(matches!(e, EngineError::Bundle { .. }), "{msg}");
         assert!(msg.contains(&format!("spec.{field}")), "{field}: {msg}");
@@ -262,16 +259,7 @@ fn a_film_bundle_feeds_each_episodes_instruction_to_the_frame_graph() {
         }
     }
     // A manifest that claims FiLM for a frame graph without the instruction input is refused.
-    let fx = common::bundle(&tiny_spec(), 7, Precision::Fp32);
-    let path = fx.bundle.join("manifest.json");
-    let mut m: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    m["spec"]["encoder_film"] = serde_json::json!(true);
-    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
-    let msg = Engine::load(&fx.bundle)
-        .err()
-        .expect("must refuse")
-        .to_string();
+    let msg = refused_with_spec("encoder_film", serde_json::json!(true)).to_string();
     assert!(
         msg.contains("frame.inputs") && msg.contains("instruction"),
         "{msg}"
