@@ -125,8 +125,9 @@ impl Rings {
         action
     }
 
-    /// Step 5: the tick's `action` ([`Rings::act_output`]) becomes the tick's command (joints `1/H` of the way from
-    /// the last command, the gripper as its decision), which fills the newest action slot.
+    /// Step 5: the tick's `action` ([`Rings::act_output`]) becomes its command (joints `1/H` of
+    /// the way from the last command, the gripper as its decision), which fills the newest action
+    /// slot.
     pub fn feed_back(&mut self, action: &[f32]) {
         let a = self.a;
         let mut fed = vec![0f32; a];

@@ -272,7 +272,8 @@ pub fn gripper_fed_back(logit: f32) -> f32 {
 /// (`A` values) the mean, per value, of action `o` of the chunk predicted `o` ticks ago, for every
 /// chunk given. `newest_first` yields the kept chunks (`k·A` values each, at most `k`), the one
 /// predicted this tick first. With one chunk, `out` is its first action, bit for bit. The one
-/// place it is written: the trainer's inference and the runtime's tick both call it.
+/// place it is written: the trainer's inference, the exporter's reference rings and the runtime's
+/// tick all call it.
 pub fn ensemble<'a>(newest_first: impl IntoIterator<Item = &'a [f32]>, out: &mut [f32]) {
     let a = out.len();
     let mut n = 0usize;
