@@ -305,8 +305,8 @@ impl ModelSpec {
     /// README's results table measures best (FiLM is what lets the encoder find the named block).
     /// `C = 4` with `K = 16` is the interval sweep's best of C ∈ {2, 4, 8, 16} at the same 64
     /// frames (`runs/compare-interval`). The act graph predicts chunks of `k = 8` actions
-    /// (`action_chunk`; the trainer README's "Action chunking with temporal ensembling": bin 90 %
-    /// and zone 79 % against 65 % and 58 % with `k = 1`, seed 0).
+    /// (`action_chunk`; `runs/compare-chunk8`, three seeds: bin 82 % and zone 78 % against 59 % and
+    /// 51 % with `k = 1`).
     pub fn demo() -> Self {
         let mut conv_channels = heapless::Vec::new();
         let mut conv_strides = heapless::Vec::new();
