@@ -128,12 +128,11 @@ pub fn parity(
         }
         if role == GraphRole::Act {
             // Every action's gripper logit (one per action of a chunk, the last of each).
+            fn grippers(v: &[f32], a: usize) -> impl Iterator<Item = &f32> {
+                v.iter().skip(a - 1).step_by(a)
+            }
             let a = spec.action_dim();
-            let grippers = |v: &[f32]| v.iter().skip(a - 1).step_by(a).copied().collect::<Vec<_>>();
-            for (g, w) in grippers(&got[0])
-                .into_iter()
-                .zip(grippers(&case.outputs[0]))
-            {
+            for (&g, &w) in grippers(&got[0], a).zip(grippers(&case.outputs[0], a)) {
                 agree += usize::from(gripper_closes(g) == gripper_closes(w));
                 decisions += 1;
             }
