@@ -134,7 +134,7 @@ pub fn expected_tensors(spec: &ModelSpec) -> Vec<(String, Vec<usize>)> {
     out.push(("actor.ln_f.gamma".into(), vec![d]));
     out.push(("actor.ln_f.beta".into(), vec![d]));
     // With action_chunk k > 1 the head predicts k actions.
-    let ka = a * usize::from(spec.action_chunk.max(1));
+    let ka = spec.act_output_dim();
     out.push(("actor.head.weight".into(), vec![d, ka]));
     out.push(("actor.head.bias".into(), vec![ka]));
     out

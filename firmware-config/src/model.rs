@@ -366,6 +366,12 @@ impl ModelSpec {
         usize::from(self.joints) + 1
     }
 
+    /// Width of the act head's output, `k·A` (`k = action_chunk`): the act graph's one output
+    /// and the chunk a tick keeps.
+    pub fn act_output_dim(&self) -> usize {
+        self.action_dim() * usize::from(self.action_chunk.max(1))
+    }
+
     /// Spatial size `(h, w)` after the conv stack.
     pub fn conv_output_hw(&self) -> (usize, usize) {
         let mut h = usize::from(self.image_height);
@@ -689,8 +695,7 @@ mod manifest {
                         t(MASK, DType::F32, &[1, l]),
                     ],
                     if self.action_chunk > 1 {
-                        let k = usize::from(self.action_chunk);
-                        vec![t(ACTION_CHUNK, DType::F32, &[1, k * a])]
+                        vec![t(ACTION_CHUNK, DType::F32, &[1, self.act_output_dim()])]
                     } else {
                         vec![t(ACTION, DType::F32, &[1, a])]
                     },

@@ -344,11 +344,7 @@ impl Actor {
             ln_in: layer_norm(d, device),
             blocks: (0..spec.layers).map(|_| Block::new(spec, device)).collect(),
             ln_f: layer_norm(d, device),
-            head: linear(
-                d,
-                spec.action_dim() * usize::from(spec.action_chunk),
-                device,
-            ),
+            head: linear(d, spec.act_output_dim(), device),
         }
     }
 

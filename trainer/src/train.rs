@@ -715,7 +715,7 @@ pub fn action_tick_weights(
     cfg: &TrainConfig,
 ) -> Vec<f32> {
     let (t, a, r) = (batch.t, cfg.spec.action_dim(), cfg.grip_event_ticks);
-    let ka = a * usize::from(cfg.spec.action_chunk);
+    let ka = cfg.spec.act_output_dim();
     // Demonstrated gripper commands are 1.0 (close) or 0.0 (open); the tick's own is the first of
     // its chunk.
     let closes = |i: usize| dynamind_sim::gripper_closes(batch.targets[i * ka + a - 1]);

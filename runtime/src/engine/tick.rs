@@ -126,7 +126,7 @@ impl TickState {
             sum_w: 0.0,
             in_window: 0,
             goal: vec![0.0; d].into_boxed_slice(),
-            chunks: Ring::new(k, k * a),
+            chunks: Ring::new(k, spec.act_output_dim()),
             action: vec![0.0; a].into_boxed_slice(),
             command: vec![0.0; a].into_boxed_slice(),
             horizon: spec.action_horizon,
