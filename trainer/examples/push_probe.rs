@@ -65,9 +65,10 @@ fn main() -> anyhow::Result<()> {
             anyhow::bail!("episode {i}: not a push: {instruction}");
         };
         // The expert on the same world: a fresh env from the same episode.
-        let mut ex_env = eval_episode(&cfg, TaskFamily::Push, i, 1000, false, camera_for(&spec)).env;
+        let mut ex_env =
+            eval_episode(&cfg, TaskFamily::Push, i, 1000, false, camera_for(&spec)).env;
         let mut ex = Expert::new(&task, derive_seed(s, 3));
-        let e = follow(&mut ex_env, zone, |env, _| Ok(ex.act(env.world())))?;
+        let e = follow(&mut ex_env, zone, |env| Ok(ex.act(env.world())))?;
 
         let q = embed_instruction(&instruction, usize::from(spec.embed_dim));
         let start = env.world().joint_positions().to_vec();
@@ -80,12 +81,18 @@ fn main() -> anyhow::Result<()> {
             0,
         );
         let mut img = vec![0u8; px];
-        let p = follow(&mut env, zone, |env, _| {
+        let p = follow(&mut env, zone, |env| {
             env.observe(&mut img);
-            let rec = st.step(&img, env.world().joint_positions()).remove(0);
-            Ok(rec.command.clone())
+            Ok(st
+                .step(&img, env.world().joint_positions())
+                .remove(0)
+                .command)
         })?;
-        println!("episode {i:3} policy {} | expert {} | {instruction}", line(&p), line(&e));
+        println!(
+            "episode {i:3} policy {} | expert {} | {instruction}",
+            line(&p),
+            line(&e)
+        );
         policy.push(p);
         expert.push(e);
     }
@@ -94,11 +101,11 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Drive `env` to the end with `command(env, tick)` and trace the push toward `zone`.
+/// Drive `env` to the end with `command(env)` and trace the push toward `zone`.
 fn follow(
     env: &mut Env,
     zone: dynamind_sim::tasks::Zone,
-    mut command: impl FnMut(&Env, usize) -> anyhow::Result<Vec<f32>>,
+    mut command: impl FnMut(&Env) -> anyhow::Result<Vec<f32>>,
 ) -> anyhow::Result<Trace> {
     let w = env.world();
     let bi = w.target_block(0).unwrap_or(0);
@@ -129,7 +136,7 @@ fn follow(
         let now = w.gripper_shut() && w.carried().is_none();
         t.closes += usize::from(now && !shut);
         shut = now;
-        let c = command(env, env.steps())?;
+        let c = command(env)?;
         env.step(&c)?;
     }
     let w = env.world();
@@ -188,8 +195,14 @@ fn summary(who: &str, ts: &[Trace]) {
             g.iter().filter(|t| t.min_to_standoff < 0.03).count(),
             med(g.iter().map(|t| t.min_to_standoff).collect()),
             moved.len(),
-            med(moved.iter().map(|t| t.first_move.unwrap().0 as f32).collect()),
-            med(moved.iter().map(|t| t.first_move.unwrap().2.abs()).collect()),
+            med(moved
+                .iter()
+                .map(|t| t.first_move.unwrap().0 as f32)
+                .collect()),
+            med(moved
+                .iter()
+                .map(|t| t.first_move.unwrap().2.abs())
+                .collect()),
             g.iter().map(|t| t.closes as f32).sum::<f32>() / g.len() as f32,
             med(g.iter().map(|t| t.travel).collect()),
             med(g.iter().map(|t| t.start_edge).collect()),
