@@ -31,6 +31,8 @@
 # chunks of 8 (trainer run k8-s0, `runs/compare-chunk8/dynamind-s0`, pre-trained inline beside
 # two other trainings and a test build: pre-training 1634 s, the frame table 115 s, 20 000 policy
 # steps in 2393 s at 1761 episode frames/s; 69 min from start to end).
+# Session 41 ran the same command alone on the 2 cores: 2388 s (40 min; pre-training 836 s, the
+# frame table 59 s, 20 000 policy steps 1490 s at 2828 episode frames/s).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-data/big3200}
