@@ -56,6 +56,14 @@ impl Region {
         let h = self.half_m - margin;
         (p[0] - self.center[0]).abs() <= h && (p[1] - self.center[1]).abs() <= h
     }
+
+    /// How far `p` is past the edge (m; negative inside), on the axis it is furthest out.
+    pub fn past_edge(&self, p: [f32; 2]) -> f32 {
+        (p[0] - self.center[0])
+            .abs()
+            .max((p[1] - self.center[1]).abs())
+            - self.half_m
+    }
 }
 
 /// One block on the table.
@@ -648,6 +656,19 @@ mod tests {
 
     fn world(id: &str, seed: u64) -> World {
         World::new(&crate::default_config(), &Task::from_id(id).unwrap(), seed)
+    }
+
+    #[test]
+    fn past_edge_is_the_distance_beyond_the_furthest_out_edge() {
+        let r = Region {
+            center: [0.5, -0.25],
+            half_m: 0.125,
+        };
+        // 0.125 right of the edge on x; 0.0625 inside on y: x decides.
+        assert_eq!(r.past_edge([0.75, -0.1875]), 0.125);
+        // Inside on both axes: the nearest edge, negative.
+        assert_eq!(r.past_edge([0.5, -0.1875]), -0.0625);
+        assert!(r.past_edge([0.5, -0.25]) == -0.125 && !r.contains([0.75, -0.1875]));
     }
 
     #[test]

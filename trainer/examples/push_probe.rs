@@ -15,7 +15,7 @@ use dynamind_sim::env::Env;
 use dynamind_sim::expert::{Expert, on_push_line, push_offset};
 use dynamind_sim::rng::derive_seed;
 use dynamind_sim::tasks::{SubtaskKind, TaskFamily};
-use dynamind_sim::world::{PUSH_STANDOFF_M, Region, World, dist, unit};
+use dynamind_sim::world::{PUSH_STANDOFF_M, World, dist, unit};
 use dynamind_trainer::data::embed_instruction;
 use dynamind_trainer::eval::{EvalEpisode, camera_for, eval_episode};
 use dynamind_trainer::files::load_run;
@@ -114,7 +114,7 @@ fn follow(
     let dir0 = unit([goal[0] - b0[0], goal[1] - b0[1]]);
     let mut t = Trace {
         min_to_standoff: f32::MAX,
-        start_edge: past_edge(&w.zone(zone), b0),
+        start_edge: w.zone(zone).past_edge(b0),
         ..Trace::default()
     };
     let mut shut = w.gripper_shut();
@@ -148,7 +148,7 @@ fn follow(
     } else {
         0.0
     };
-    t.past_edge = past_edge(&w.zone(zone), b);
+    t.past_edge = w.zone(zone).past_edge(b);
     t.success = env.success();
     Ok(t)
 }
@@ -210,12 +210,4 @@ fn summary(who: &str, ts: &[Trace]) {
             med(g.iter().map(|t| t.past_edge).collect()),
         );
     }
-}
-
-/// How far `p` is past `region`'s edge (m; negative inside), on the axis it is furthest out.
-fn past_edge(region: &Region, p: [f32; 2]) -> f32 {
-    (p[0] - region.center[0])
-        .abs()
-        .max((p[1] - region.center[1]).abs())
-        - region.half_m
 }

@@ -191,7 +191,7 @@ fn main() -> anyhow::Result<()> {
                         2
                     };
                     held_over[over] += 1;
-                    let miss = past_edge(&region, p);
+                    let miss = region.past_edge(p);
                     held_miss_sum += miss;
                     let tail = &grips[grips.len().saturating_sub(10)..];
                     let grip = tail.iter().sum::<f32>() / tail.len().max(1) as f32;
@@ -207,7 +207,7 @@ fn main() -> anyhow::Result<()> {
                         expert_release_ticks.push(t);
                     }
                     let off = [pos[0] - region.center[0], pos[1] - region.center[1]];
-                    let miss = past_edge(&region, pos);
+                    let miss = region.past_edge(pos);
                     if region.contains(pos) {
                         inside += 1;
                     } else {
@@ -304,14 +304,6 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// How far `p` is past `region`'s edge (m; negative inside), on the axis it is furthest out.
-fn past_edge(region: &dynamind_sim::world::Region, p: [f32; 2]) -> f32 {
-    (p[0] - region.center[0])
-        .abs()
-        .max((p[1] - region.center[1]).abs())
-        - region.half_m
 }
 
 /// Record the first tick (and the block's position) at which the first subtask's block, once
